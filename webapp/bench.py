@@ -1,0 +1,65 @@
+"""`sopra bench`: figures for the model's speed, measured here and now (not a test)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from control import Robot
+
+
+def _percentiles_us(samples_s: list[float]) -> dict[str, float]:
+    arr = np.asarray(samples_s) * 1e6
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+def random_configurations(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Configurations (n, nq) over the stroke and bends up to 1 rad per axis."""
+    Q = rng.uniform(-1.0, 1.0, size=(n, robot.nq))
+    Q[:, 0] = rng.uniform(0.0, robot.description.prismatic.stroke_m, size=n)
+    return Q
+
+
+def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[str, float]:
+    """Per-call time of `robot.update` (all model terms for one (q, q̇)) [µs]."""
+    rng = np.random.default_rng(seed)
+    Q = random_configurations(robot, calls, rng)
+    Qd = rng.normal(0.0, 0.5, size=Q.shape)
+    for i in range(min(200, calls)):  # warm caches and allocators
+        robot.update(Q[i], Qd[i])
+    samples = []
+    clock = time.perf_counter
+    for q, qd in zip(Q, Qd, strict=True):
+        t0 = clock()
+        robot.update(q, qd)
+        samples.append(clock() - t0)
+    return _percentiles_us(samples)
+
+
+def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: int = 0) -> float:
+    """Vectorized tip positions per second (median over `repeats` batches)."""
+    Q = random_configurations(robot, batch, np.random.default_rng(seed))
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        robot.tip_positions(Q)
+        rates.append(batch / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+def run_bench(robot: Robot, progress: Any = None) -> dict[str, Any]:
+    """All benchmark figures as one JSON-ready dict."""
+    say = progress or (lambda _msg: None)
+    say("model update (5000 calls)…")
+    model_update = bench_model_update(robot)
+    say("vectorized forward kinematics (5 × 100000 configurations)…")
+    fk = bench_fk_batch(robot)
+    return {
+        "robot": robot.description.name,
+        "nq": robot.nq,
+        "chain_joints": robot.model.nq,
+        "model_update_us": model_update,
+        "fk_batch_per_s": fk,
+    }
