@@ -66,9 +66,7 @@ class PrismaticDescription:
     @property
     def pam_force_per_pa_m2(self) -> float:
         """Upward stage force per unit PAM pressure [N/Pa] (paper eq. 3: n_Mc·r·A_a/n_L)."""
-        return (
-            self.pam_count * self.lever_force_ratio * self.pam_area_m2 / self.lever_arm_count
-        )
+        return self.pam_count * self.lever_force_ratio * self.pam_area_m2 / self.lever_arm_count
 
 
 @dataclass(frozen=True)
@@ -172,9 +170,7 @@ def _build(cls: type, table: Any, path: str) -> Any:
         elif kind == "tuple[float, ...]":
             if not isinstance(raw, list) or len(raw) < 2:
                 raise DescriptionError(f"{where}: must be a list of at least 2 numbers")
-            values[f.name] = tuple(
-                _number(f"{where}[{i}]", v, "curve") for i, v in enumerate(raw)
-            )
+            values[f.name] = tuple(_number(f"{where}[{i}]", v, "curve") for i, v in enumerate(raw))
         else:  # nested tables are built by the caller
             values[f.name] = raw
     return values

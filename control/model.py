@@ -167,6 +167,22 @@ class Robot:
         dyn = Dynamics(JmT @ M @ Jm, JmT @ c_xi, JmT @ g_xi, self.K, self.D, self.A, e)
         return ModelUpdate(dyn, T_world_tip, J_tip, np.array(jdot_qdot))
 
+    def forward_terms(self, q: Array, q_dot: Array) -> tuple[Array, Array, Array, Array]:
+        """The lean set a simulator needs: B, h = c + g, J_tip (3, nq) and p_world_tip (3,).
+
+        Skips the tip's J̇q̇ and the second kinematics pass of `update`.
+        """
+        model, data = self.model, self.data
+        xi, xi_dot, Jm, Jm_dot = self.chain.evaluate(q, q_dot)
+        M = pin.crba(model, data, xi)  # also places the joints (data.oMi)
+        h_xi = pin.rnea(model, data, xi, xi_dot, Jm_dot @ q_dot)  # B_ξ J̇m q̇ + c_ξ + g_ξ
+        pin.computeJointJacobians(model, data, xi)
+        world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        J_tip = pin.getFrameJacobian(model, data, self._tip_frame, world)[:3] @ Jm
+        p_tip = pin.updateFramePlacement(model, data, self._tip_frame).translation
+        JmT = Jm.T
+        return JmT @ M @ Jm, JmT @ h_xi, J_tip, np.array(p_tip)
+
     def potential_energy(self, q: Array) -> float:
         """Gravitational potential energy V(q) [J] (zero at the mount's height)."""
         xi = self.chain_state(q, np.zeros(self.nq)).xi

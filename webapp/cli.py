@@ -7,14 +7,20 @@ Long work reports progress on stderr; `--json` prints one JSON document on stdou
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from control.description import DEFAULT_DESCRIPTION_PATH, DescriptionError
+from hw.session import DEFAULT_ENDPOINT, ZenohSettings
 
 DEFAULT_URDF_PATH = DEFAULT_DESCRIPTION_PATH.parent / "sopra.urdf"
+
+
+class UsageError(ValueError):
+    """A flag's value is wrong (exit code 2)."""
 
 
 def _stderr(message: str) -> None:
@@ -60,9 +66,86 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         mu = result["model_update_us"]
-        print(f"robot {result['robot']}: nq = {result['nq']}, chain joints {result['chain_joints']}")
+        print(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
         print(f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}")
         print(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
+    return 0
+
+
+def _zenoh_flags(parser: argparse.ArgumentParser, connect: str | None, listen: str | None) -> None:
+    parser.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to, repeatable (default: {connect or 'none'})",
+    )
+    parser.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on, repeatable (default: {listen or 'none'})",
+    )
+    parser.set_defaults(zenoh_default_connect=connect, zenoh_default_listen=listen)
+
+
+def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
+    """Zenoh settings from the `--zenoh-*` flags (one clear error for a bad endpoint)."""
+    connect = args.zenoh_connect or (
+        [args.zenoh_default_connect] if args.zenoh_default_connect else []
+    )
+    listen = args.zenoh_listen or ([args.zenoh_default_listen] if args.zenoh_default_listen else [])
+    try:
+        return ZenohSettings(listen=tuple(listen), connect=tuple(connect))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def cmd_bridge_sim(args: argparse.Namespace) -> int:
+    import signal
+
+    from control.description import load_description
+    from hw.keys import Keys
+    from hw.sim.bridge import BridgeSettings, SimBridge
+    from hw.sim.config import PlantConfig
+
+    description = load_description(args.config)
+    try:
+        base = PlantConfig.exact() if args.exact else PlantConfig()
+        plant = dataclasses.replace(
+            base,
+            **{
+                name: value
+                for name, value in (
+                    ("mocap_position_noise_m", args.mocap_noise_m),
+                    ("mocap_latency_s", args.mocap_latency_s),
+                    ("mocap_drop_rate", args.mocap_drop_rate),
+                    ("payload_kg", args.payload_kg),
+                )
+                if value is not None
+            },
+        )
+        settings = BridgeSettings(
+            mocap_rate_hz=args.mocap_rate,
+            valve_rate_hz=args.valve_rate,
+            valve_timeout_s=args.valve_timeout,
+            seed=args.seed,
+        )
+        keys = Keys(args.robot)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    bridge = SimBridge(description, zenoh_settings(args), keys, plant, settings)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: bridge.stop())
+    endpoints = ", ".join(bridge.link.settings.connect) or "nothing"
+    _stderr(
+        f"sopra bridge sim: robot {args.robot}, connecting to {endpoints}; mocap "
+        f"{settings.mocap_rate_hz:g} Hz, valve state {settings.valve_rate_hz:g} Hz, watchdog "
+        f"{settings.valve_timeout_s * 1e3:g} ms; plant {'exact' if args.exact else 'with mismatch'}"
+    )
+    bridge.run()
+    _stderr("sopra bridge sim: stopped")
     return 0
 
 
@@ -94,6 +177,32 @@ def build_parser() -> argparse.ArgumentParser:
         "--seconds", type=float, default=5.0, metavar="S", help="control loop run length"
     )
     p.set_defaults(func=cmd_bench)
+
+    bridge = sub.add_parser("bridge", help="run a hardware bridge process")
+    bridge_sub = bridge.add_subparsers(dest="bridge", metavar="KIND", required=True)
+    p = bridge_sub.add_parser(
+        "sim",
+        help="the simulated plant: valve and mocap bridge in one process",
+        description="Simulated arm, valves and motion capture speaking the bridges' Zenoh "
+        "protocol. Applies valves/cmd, publishes valves/state and mocap/frame; vents all "
+        "channels when commands stop for --valve-timeout.",
+    )
+    _common(p)
+    _zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen=None)
+    p.add_argument("--mocap-rate", type=float, default=200.0, metavar="HZ", help="default 200")
+    p.add_argument("--valve-rate", type=float, default=100.0, metavar="HZ", help="default 100")
+    p.add_argument(
+        "--valve-timeout", type=float, default=0.1, metavar="S", help="watchdog (default 0.1 s)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument(
+        "--exact", action="store_true", help="no mismatch, friction or noise (plant = model)"
+    )
+    p.add_argument("--mocap-noise-m", type=float, default=None, metavar="M", help="position σ")
+    p.add_argument("--mocap-latency-s", type=float, default=None, metavar="S")
+    p.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
+    p.add_argument("--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip")
+    p.set_defaults(func=cmd_bridge_sim)
     return parser
 
 
@@ -105,6 +214,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return func(args)
     except DescriptionError as exc:
         _stderr(f"sopra: error: robot description: {exc}")
+        return 2
+    except UsageError as exc:
+        _stderr(f"sopra: error: {exc}")
         return 2
     except KeyboardInterrupt:
         return 130

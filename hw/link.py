@@ -1,0 +1,370 @@
+"""The server's Zenoh link (`Link`) and the bridges' side of the same wire (`BridgeLink`).
+
+Zenoh callbacks run on Zenoh threads. Here they only decode (or count and drop) and hand the
+message on: `Link` via `loop.call_soon_threadsafe`, so all its state changes on the asyncio
+loop thread. They never block and never call Zenoh.
+"""
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple, Self, TypeVar
+
+import zenoh
+
+from hw.keys import Keys
+from hw.messages import (
+    MalformedLog,
+    MessageError,
+    MocapFrame,
+    TelemetryEvent,
+    TelemetryState,
+    ValveCommand,
+    ValveState,
+    decode_mocap_frame,
+    decode_valve_command,
+    decode_valve_state,
+    encode,
+    validate_mocap_frame,
+    validate_telemetry_event,
+    validate_telemetry_state,
+    validate_valve_command,
+    validate_valve_state,
+)
+from hw.session import ZenohSettings, open_session
+
+_log = logging.getLogger(__name__)
+T = TypeVar("T")
+Arrival = Callable[[T, int], None]
+"""Callback of a message and its arrival time [ns] (clock_ns at the Zenoh callback)."""
+
+
+class LinkError(RuntimeError):
+    """The link is used before `start()` or after `close()`."""
+
+
+class LinkStats(NamedTuple):
+    """Message counters of a link."""
+
+    received: int
+    """Messages decoded and delivered."""
+    malformed: int
+    """Messages that failed to decode or validate."""
+    dropped: int
+    """Well-formed messages that could not be handed on (loop closed, link closing)."""
+
+
+class _Endpoint:
+    """One Zenoh session and the entities declared on it; `close()` undeclares, then closes."""
+
+    def __init__(
+        self,
+        settings: ZenohSettings,
+        keys: Keys,
+        n_channels: int,
+        malformed: MalformedLog | None,
+        clock_ns: Callable[[], int],
+    ) -> None:
+        if type(n_channels) is not int or n_channels < 1:
+            raise ValueError(f"n_channels must be a positive integer, got {n_channels!r}")
+        self.settings = settings
+        self.keys = keys
+        self.n_channels = n_channels
+        self.malformed = malformed or MalformedLog(logging.getLogger(type(self).__module__))
+        self._clock_ns = clock_ns
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._closing = False
+        self._received = 0
+        self._dropped = 0
+        self._count_lock = threading.Lock()
+
+    def _declare(self) -> None:
+        raise NotImplementedError
+
+    def start(self) -> None:
+        """Open the session and declare everything; blocks up to ~0.5 s when connecting."""
+        if self._session is not None or self._closing:
+            raise LinkError(f"{type(self).__name__} can be started once")
+        self._session = open_session(self.settings)
+        try:
+            self._declare()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Undeclare every entity, then close the session (idempotent; frees listen ports)."""
+        self._closing = True
+        session, self._session = self._session, None
+        if session is None:
+            return
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as e:
+                _log.debug("undeclare failed: %s", e)
+        self._entities.clear()
+        self._publishers.clear()
+        session.close()
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def is_open(self) -> bool:
+        """True between `start()` and `close()`."""
+        return self._session is not None
+
+    @property
+    def stats(self) -> LinkStats:
+        """Counters of received, malformed and dropped messages."""
+        with self._count_lock:
+            return LinkStats(self._received, self.malformed.total, self._dropped)
+
+    def _require_session(self) -> zenoh.Session:
+        if self._session is None:
+            raise LinkError(f"{type(self).__name__} is not started (or already closed)")
+        return self._session
+
+    def _publisher(self, key: str, priority: zenoh.Priority, express: bool) -> None:
+        self._publishers[key] = pub = self._require_session().declare_publisher(
+            key, priority=priority, express=express, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._entities.append(pub)
+
+    def _put(self, key: str, payload: bytes) -> None:
+        if self._session is None or key not in self._publishers:
+            raise LinkError(f"{type(self).__name__} does not publish {key} (started? closed?)")
+        self._publishers[key].put(payload)
+
+    def _token(self, key: str) -> None:
+        self._entities.append(self._require_session().liveliness().declare_token(key))
+
+    def _subscribe(self, key: str, decode: Callable[[bytes], T], deliver: Arrival[T]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            arrival_ns = self._clock_ns()
+            if self._closing or sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                msg = decode(sample.payload.to_bytes())
+            except MessageError as e:
+                self.malformed.drop(key, e)
+                return
+            except Exception as e:  # a decoder bug must not kill the subscriber
+                self.malformed.drop(key, f"unexpected {type(e).__name__}: {e}")
+                return
+            try:
+                deliver(msg, arrival_ns)
+            except Exception as e:  # e.g. RuntimeError from a closed event loop
+                self._count(dropped=True)
+                _log.debug("dropped a message on %s: %s", key, e)
+
+        self._entities.append(self._require_session().declare_subscriber(key, on_sample))
+
+    def _watch(self, key: str, on_change: Callable[[bool], None]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            if not self._closing:
+                try:
+                    on_change(sample.kind == zenoh.SampleKind.PUT)
+                except Exception as e:
+                    _log.debug("dropped a liveliness change on %s: %s", key, e)
+
+        liveliness = self._require_session().liveliness()
+        self._entities.append(liveliness.declare_subscriber(key, on_sample, history=True))
+
+    def _count(self, dropped: bool = False) -> None:
+        with self._count_lock:
+            if dropped:
+                self._dropped += 1
+            else:
+                self._received += 1
+
+
+class Link(_Endpoint):
+    """The server's side: publishes valve commands and telemetry, receives mocap and valve state.
+
+    Create and use it on the loop thread. Optional callbacks run on the loop thread with the
+    message and its arrival time [ns] (`clock_ns`, monotonic by default):
+    on_mocap(frame, arrival_ns), on_valve_state(state, arrival_ns), on_alive(name, alive) with
+    name "valves" or "mocap".
+    """
+
+    def __init__(
+        self,
+        settings: ZenohSettings,
+        keys: Keys,
+        n_channels: int,
+        loop: asyncio.AbstractEventLoop,
+        *,
+        on_mocap: Arrival[MocapFrame] | None = None,
+        on_valve_state: Arrival[ValveState] | None = None,
+        on_alive: Callable[[str, bool], None] | None = None,
+        malformed: MalformedLog | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        super().__init__(settings, keys, n_channels, malformed, clock_ns)
+        self._loop = loop
+        self._on_mocap = on_mocap
+        self._on_valve_state = on_valve_state
+        self._on_alive = on_alive
+        self._latest_mocap: tuple[MocapFrame, int] | None = None
+        self._latest_valve_state: tuple[ValveState, int] | None = None
+        self._alive = {"valves": False, "mocap": False}
+
+    def _declare(self) -> None:
+        k, n, realtime = self.keys, self.n_channels, zenoh.Priority.REAL_TIME
+        self._subscribe(k.mocap_frame, decode_mocap_frame, self._handoff(self._got_mocap))
+        self._subscribe(
+            k.valves_state, lambda b: decode_valve_state(b, n), self._handoff(self._got_state)
+        )
+        self._watch(k.alive_valves, lambda alive: self._call(self._set_alive, "valves", alive))
+        self._watch(k.alive_mocap, lambda alive: self._call(self._set_alive, "mocap", alive))
+        self._publisher(k.valves_cmd, realtime, express=True)
+        self._publisher(k.telemetry_state, zenoh.Priority.DATA, express=False)
+        self._publisher(k.telemetry_events, zenoh.Priority.DATA_HIGH, express=False)
+        self._token(k.alive_server)
+
+    def _call(self, fn: Callable[..., None], *args: Any) -> None:
+        self._loop.call_soon_threadsafe(fn, *args)
+
+    def _handoff(self, fn: Arrival[T]) -> Arrival[T]:
+        return lambda msg, arrival_ns: self._call(fn, msg, arrival_ns)
+
+    def _got_mocap(self, frame: MocapFrame, arrival_ns: int) -> None:
+        if self._closing:
+            self._count(dropped=True)
+            return
+        self._latest_mocap = (frame, arrival_ns)
+        self._count()
+        if self._on_mocap is not None:
+            self._on_mocap(frame, arrival_ns)
+
+    def _got_state(self, state: ValveState, arrival_ns: int) -> None:
+        if self._closing:
+            self._count(dropped=True)
+            return
+        self._latest_valve_state = (state, arrival_ns)
+        self._count()
+        if self._on_valve_state is not None:
+            self._on_valve_state(state, arrival_ns)
+
+    def _set_alive(self, name: str, alive: bool) -> None:
+        if self._closing or self._alive[name] == alive:
+            return
+        self._alive[name] = alive
+        if self._on_alive is not None:
+            self._on_alive(name, alive)
+
+    def publish_valve_command(self, cmd: ValveCommand) -> None:
+        """Validate and send a valve command; raise MessageError (nothing sent) or LinkError."""
+        validate_valve_command(cmd, self.n_channels)
+        self._put(self.keys.valves_cmd, encode(cmd))
+
+    def publish_telemetry(self, state: TelemetryState) -> None:
+        """Validate and send the telemetry state; raise MessageError or LinkError."""
+        validate_telemetry_state(state, self.n_channels)
+        self._put(self.keys.telemetry_state, encode(state))
+
+    def publish_event(self, event: TelemetryEvent) -> None:
+        """Validate and send an event; raise MessageError or LinkError."""
+        validate_telemetry_event(event)
+        self._put(self.keys.telemetry_events, encode(event))
+
+    @property
+    def latest_mocap(self) -> tuple[MocapFrame, int] | None:
+        """Newest mocap frame and its arrival time [ns], None before the first."""
+        return self._latest_mocap
+
+    @property
+    def latest_valve_state(self) -> tuple[ValveState, int] | None:
+        """Newest valve state and its arrival time [ns], None before the first."""
+        return self._latest_valve_state
+
+    def mocap_age_s(self, now_ns: int | None = None) -> float | None:
+        """Time since the newest mocap frame arrived [s] (clock_ns), None before the first."""
+        if self._latest_mocap is None:
+            return None
+        now_ns = self._clock_ns() if now_ns is None else now_ns
+        return (now_ns - self._latest_mocap[1]) * 1e-9
+
+    @property
+    def valves_alive(self) -> bool:
+        """True while a valve bridge's liveliness token is present."""
+        return self._alive["valves"]
+
+    @property
+    def mocap_alive(self) -> bool:
+        """True while a mocap bridge's liveliness token is present."""
+        return self._alive["mocap"]
+
+
+class BridgeLink(_Endpoint):
+    """A bridge's side: receives valve commands, publishes valve state and mocap frames.
+
+    valves / mocap: which roles this bridge plays (the simulated plant plays both); each role
+    declares its liveliness token. on_command(cmd, arrival_ns) runs on a Zenoh thread unless
+    `loop` is given (then on that loop's thread); it must return quickly and not call Zenoh.
+    """
+
+    def __init__(
+        self,
+        settings: ZenohSettings,
+        keys: Keys,
+        n_channels: int,
+        on_command: Arrival[ValveCommand] | None = None,
+        *,
+        loop: asyncio.AbstractEventLoop | None = None,
+        valves: bool = True,
+        mocap: bool = True,
+        malformed: MalformedLog | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        super().__init__(settings, keys, n_channels, malformed, clock_ns)
+        self._on_command = on_command
+        self._loop = loop
+        self._valves = valves
+        self._mocap = mocap
+        self._latest_command: tuple[ValveCommand, int] | None = None
+
+    def _declare(self) -> None:
+        k, n, high = self.keys, self.n_channels, zenoh.Priority.INTERACTIVE_HIGH
+        if self._valves:
+            self._subscribe(k.valves_cmd, lambda b: decode_valve_command(b, n), self._got_command)
+            self._publisher(k.valves_state, high, express=True)
+            self._token(k.alive_valves)
+        if self._mocap:
+            self._publisher(k.mocap_frame, high, express=True)
+            self._token(k.alive_mocap)
+
+    def _got_command(self, cmd: ValveCommand, arrival_ns: int) -> None:
+        self._latest_command = (cmd, arrival_ns)
+        self._count()
+        if self._on_command is None:
+            return
+        if self._loop is None:
+            self._on_command(cmd, arrival_ns)
+        else:
+            self._loop.call_soon_threadsafe(self._on_command, cmd, arrival_ns)
+
+    @property
+    def latest_command(self) -> tuple[ValveCommand, int] | None:
+        """Newest valid valve command and its arrival time [ns] (for the valve watchdog)."""
+        return self._latest_command
+
+    def publish_valve_state(self, state: ValveState) -> None:
+        """Validate and send measured valve state; raise MessageError or LinkError."""
+        validate_valve_state(state, self.n_channels)
+        self._put(self.keys.valves_state, encode(state))
+
+    def publish_mocap_frame(self, frame: MocapFrame) -> None:
+        """Validate and send a mocap frame; raise MessageError or LinkError."""
+        validate_mocap_frame(frame)
+        self._put(self.keys.mocap_frame, encode(frame))

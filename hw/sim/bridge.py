@@ -1,0 +1,146 @@
+"""`sopra bridge sim`: the simulated plant as a Zenoh process, speaking the valve and mocap
+bridges' protocol.
+
+One thread paces the plant against the wall clock (fixed 1 ms steps, catching up by at most
+`MAX_CATCH_UP_S` after a stall), applies the newest valid command, publishes mocap frames at
+the mocap rate and valve state at the valve rate. Wire stamps (`t_ns`) are wall-clock time
+(`time.time_ns`), comparable across machines with synchronized clocks.
+
+Its own watchdog vents every channel to 0 Pa and sets `fault` when no valid command arrived
+for `valve_timeout_s`; the next valid command clears the fault. The plant clamps every
+channel to its limit whatever it is sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.description import RobotDescription
+from hw.keys import Keys
+from hw.link import BridgeLink
+from hw.messages import ValveCommand, ValveState
+from hw.session import ZenohSettings
+from hw.sim.config import PlantConfig
+from hw.sim.mocap import MocapSynth
+from hw.sim.plant import SimPlant
+from hw.sim.scene import Scene
+
+_log = logging.getLogger(__name__)
+MAX_CATCH_UP_S = 0.05
+WATCHDOG_FAULT = "command timeout: vented"
+
+
+@dataclass(frozen=True)
+class BridgeSettings:
+    """Rates and the watchdog of the simulated bridge."""
+
+    mocap_rate_hz: float = 200.0
+    valve_rate_hz: float = 100.0
+    valve_timeout_s: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.mocap_rate_hz <= 1000.0:
+            raise ValueError(f"mocap rate must be in [1, 1000] Hz, got {self.mocap_rate_hz}")
+        if not 1.0 <= self.valve_rate_hz <= 1000.0:
+            raise ValueError(f"valve rate must be in [1, 1000] Hz, got {self.valve_rate_hz}")
+        if not 0.005 <= self.valve_timeout_s <= 10.0:
+            raise ValueError(f"valve timeout must be in [0.005, 10] s, got {self.valve_timeout_s}")
+
+
+class SimBridge:
+    """The plant behind a `BridgeLink`; `run()` blocks until `stop()`."""
+
+    def __init__(
+        self,
+        description: RobotDescription,
+        zenoh_settings: ZenohSettings,
+        keys: Keys,
+        plant_config: PlantConfig | None = None,
+        settings: BridgeSettings | None = None,
+        scene: Scene | None = None,
+    ) -> None:
+        self.settings = settings or BridgeSettings()
+        self.plant_config = plant_config or PlantConfig()
+        self.plant = SimPlant(description, self.plant_config, scene)
+        self.mocap = MocapSynth(
+            self.plant, self.plant_config, np.random.default_rng(self.settings.seed)
+        )
+        self.link = BridgeLink(zenoh_settings, keys, self.plant.robot.n_channels)
+        self.fault: str | None = WATCHDOG_FAULT  # vented until the first valid command
+        self.applied_seq = 0
+        self._last_seen: tuple[ValveCommand, int] | None = None
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _apply_commands(self, now_ns: int) -> None:
+        latest = self.link.latest_command
+        if latest is not None and latest is not self._last_seen:
+            self._last_seen = latest
+            cmd, _arrival = latest
+            self.plant.command(cmd.pressure_pa, cmd.gripper_closed)
+            self.applied_seq = cmd.seq
+            if self.fault is not None:
+                _log.info("valid command seq %d: resuming", cmd.seq)
+            self.fault = None
+        age_s = (now_ns - self._last_seen[1]) * 1e-9 if self._last_seen else float("inf")
+        if age_s > self.settings.valve_timeout_s and self.fault is None:
+            _log.warning("no valid command for %.0f ms: venting", age_s * 1e3)
+            self.fault = WATCHDOG_FAULT
+        if self.fault is not None:
+            self.plant.vent()
+
+    def run(self) -> None:
+        """Serve until `stop()`: pace the plant, watchdog, publish frames and valve state."""
+        self.link.start()
+        try:
+            self._loop()
+        finally:
+            self.link.close()
+
+    def _loop(self) -> None:
+        dt = self.plant.config.dt_s
+        mocap_period = 1.0 / self.settings.mocap_rate_hz
+        valve_period = 1.0 / self.settings.valve_rate_hz
+        start = time.monotonic()
+        sim_t = 0.0
+        next_mocap = next_valve = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic() - start
+            if now - sim_t > MAX_CATCH_UP_S:
+                sim_t = now - MAX_CATCH_UP_S  # stalled: drop the backlog, don't spiral
+            while sim_t + dt <= now:
+                self._apply_commands(time.monotonic_ns())
+                self.plant.step()
+                sim_t += dt
+                if sim_t >= next_mocap:
+                    self.mocap.capture(time.time_ns())
+                    next_mocap += mocap_period
+                    if next_mocap < sim_t:
+                        next_mocap = sim_t + mocap_period
+            for frame in self.mocap.due(time.time_ns()):
+                self.link.publish_mocap_frame(frame)
+            if now >= next_valve:
+                self._publish_valve_state()
+                next_valve = max(next_valve + valve_period, now)
+            # Sleep to the next plant step; the loop wakes at about 1 kHz.
+            wait = sim_t + dt - (time.monotonic() - start)
+            if wait > 0:
+                self._stop.wait(wait)
+
+    def _publish_valve_state(self) -> None:
+        self.link.publish_valve_state(
+            ValveState(
+                seq=self.applied_seq,
+                t_ns=time.time_ns(),
+                pressure_pa=self.plant.pressure_pa.tolist(),
+                fault=self.fault,
+            )
+        )

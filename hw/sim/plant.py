@@ -1,0 +1,177 @@
+"""The simulated arm: the full model with the plant's own parameters, integrated at a fixed step.
+
+Per step (semi-implicit Euler, dt ≤ 1 ms):
+  valves    ṗ = clip((p_set − p)/τ_v, ±slew), p ∈ [0, limit] per channel;
+  PAMs      the actuation-mode weight w ∈ [0, 1] (1 = contraction curve) follows the
+            velocity rule of eq. 2 with a lag, so the hysteresis has memory at standstill;
+  arm       B q̈ = A p − K q − D q̇ − c − g − e(w) − friction + J_tipᵀ f_tip;
+  contact   a penalty spring-damper keeps the tip (or the held object's bottom) above the
+            table; a held object's weight hangs on the tip;
+  stops     the prismatic joint stops inelastically at 0 and at the stroke.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.description import RobotDescription
+from control.model import Robot
+from hw.sim.config import MEASURED_CHAMBER_MATRIX, PlantConfig, plant_description
+from hw.sim.scene import Scene, default_scene
+
+Array = NDArray[np.float64]
+
+
+def _plant_actuation(robot: Robot, config: PlantConfig) -> Array:
+    A = robot.A.copy()
+    if config.measured_chamber_matrix:
+        for i, seg in enumerate(robot.description.segments):
+            for k in range(3):
+                A[1 + 2 * i, 3 * i + k] = -seg.chamber_moment_m3 * MEASURED_CHAMBER_MATRIX[0][k]
+                A[2 + 2 * i, 3 * i + k] = -seg.chamber_moment_m3 * MEASURED_CHAMBER_MATRIX[1][k]
+    return A
+
+
+class SimPlant:
+    """State and stepping of the simulated arm, its valves and its scene."""
+
+    def __init__(
+        self,
+        description: RobotDescription,
+        config: PlantConfig | None = None,
+        scene: Scene | None = None,
+    ) -> None:
+        self.config = config or PlantConfig()
+        self.robot = Robot(plant_description(description, self.config))
+        self.A = _plant_actuation(self.robot, self.config)
+        self.scene = scene if scene is not None else default_scene()
+        self.limits_pa = self.robot.pressure_limits_pa.copy()
+        nq, nc = self.robot.nq, self.robot.n_channels
+        self.t_s = 0.0
+        self.q = np.zeros(nq)
+        # Vented PAMs: the stage rests at the bottom of its stroke, or where the tip meets the
+        # table if that comes first.
+        z_tip_contracted = float(self.robot.tip_pose(self.q)[2, 3])
+        self.q[0] = min(
+            description.prismatic.stroke_m, max(0.0, z_tip_contracted - self.scene.table_z_m)
+        )
+        self.q_dot = np.zeros(nq)
+        self.q_ddot = np.zeros(nq)
+        self.pressure_pa = np.zeros(nc)
+        self.setpoint_pa = np.zeros(nc)
+        self.gripper_closed = False
+        self.pam_mode = 0.0  # 1 = contraction curve, 0 = relaxation curve
+        self.p_world_tip = self.robot.tip_pose(self.q)[:3, 3]
+        self._stroke = description.prismatic.stroke_m
+        self._gravity = description.gravity_m_s2
+
+    # --- inputs ---------------------------------------------------------------------------
+    def command(self, pressure_pa: Sequence[float], gripper_closed: bool) -> None:
+        """New valve setpoints; each channel is clamped to [0, limit], non-finite → 0."""
+        p = np.asarray(pressure_pa, dtype=float)
+        if p.shape != self.setpoint_pa.shape:
+            raise ValueError(f"need {self.setpoint_pa.size} channels, got {p.shape}")
+        p = np.where(np.isfinite(p), p, 0.0)
+        self.setpoint_pa = np.clip(p, 0.0, self.limits_pa)
+        if bool(gripper_closed) != self.gripper_closed:
+            self.gripper_closed = bool(gripper_closed)
+            self.scene.set_gripper(self.gripper_closed, self.p_world_tip)
+
+    def vent(self) -> None:
+        """Safe state: all setpoints to 0 Pa (the gripper keeps its state)."""
+        self.setpoint_pa = np.zeros_like(self.setpoint_pa)
+
+    # --- dynamics -------------------------------------------------------------------------
+    def accelerations(self, q: Array, q_dot: Array, pressure_pa: Array) -> Array:
+        """q̈ of the plant at a state and applied channel pressures (no valve dynamics)."""
+        cfg = self.config
+        robot = self.robot
+        B, h, J_tip, p_tip = robot.forward_terms(q, q_dot)
+        self.p_world_tip = p_tip
+        tau = self.A @ pressure_pa - robot.K @ q - robot.D @ q_dot - h
+        # PAM elastic force with the lagged actuation mode (eq. 2 with memory).
+        pam = robot.pam
+        p0 = (
+            self.pam_mode * pam.contraction_pa(q[0])
+            + (1.0 - self.pam_mode) * pam.relaxation_pa(q[0])
+            - pam.weight_pressure_pa
+        )
+        tau[0] -= self.A[0, -1] * p0
+        if cfg.piston_friction_n > 0 or cfg.piston_viscous_ns_per_m > 0:
+            v = q_dot[0]
+            tau[0] -= cfg.piston_friction_n * math.tanh(v / cfg.friction_velocity_m_s)
+            tau[0] -= cfg.piston_viscous_ns_per_m * v
+        self._bend_limit(q, tau)
+        f_tip = self._tip_force(p_tip, J_tip @ q_dot)
+        if f_tip is not None:
+            tau += J_tip.T @ f_tip
+        q_ddot = np.linalg.solve(B, tau)
+        # At an end stop the stop's reaction holds the stage (q̈_p = 0) whenever the free
+        # motion would push into it; the arm then moves with the stage fixed.
+        at_top = q[0] <= 0.0 and q_dot[0] <= 0.0 and q_ddot[0] < 0.0
+        at_bottom = q[0] >= self._stroke and q_dot[0] >= 0.0 and q_ddot[0] > 0.0
+        if at_top or at_bottom:
+            q_ddot = np.zeros_like(q_ddot)
+            q_ddot[1:] = np.linalg.solve(B[1:, 1:], tau[1:])
+        return q_ddot
+
+    def _bend_limit(self, q: Array, tau: Array) -> None:
+        """Strain stiffening beyond `bend_limit_rad`: keeps every segment well short of the
+        chain's Euler singularity at θ = π·sections, whatever the pressures."""
+        cfg = self.config
+        for i in range(self.robot.description.n_segments):
+            tx, ty = q[1 + 2 * i], q[2 + 2 * i]
+            theta = math.hypot(tx, ty)
+            excess = theta - cfg.bend_limit_rad
+            if excess > 0:
+                scale = cfg.bend_limit_stiffness_nm_per_rad2 * excess * excess / theta
+                tau[1 + 2 * i] -= scale * tx
+                tau[2 + 2 * i] -= scale * ty
+
+    def _tip_force(self, p_tip: Array, v_tip: Array) -> Array | None:
+        """Payload weight and table contact at the tip [N], or None when there is none."""
+        cfg = self.config
+        mass = cfg.payload_kg + self.scene.held_mass_kg()
+        bottom_z = p_tip[2] - self.scene.held_height_m()
+        depth = self.scene.table_z_m - bottom_z
+        if mass == 0 and depth <= 0:
+            return None
+        f = np.array([0.0, 0.0, -mass * self._gravity])
+        if depth > 0:
+            normal = cfg.contact_stiffness_n_per_m * depth - cfg.contact_damping_ns_per_m * v_tip[2]
+            if normal > 0:
+                f[2] += normal
+                f[:2] -= cfg.contact_tangential_damping_ns_per_m * v_tip[:2]
+        return f
+
+    def step(self, n_steps: int = 1) -> None:
+        """Advance the plant by `n_steps` fixed steps."""
+        cfg = self.config
+        dt = cfg.dt_s
+        tau_v = max(cfg.valve_time_constant_s, dt)
+        max_dp = cfg.valve_slew_pa_per_s * dt
+        pam = self.robot.pam
+        for _ in range(n_steps):
+            dp = np.clip((self.setpoint_pa - self.pressure_pa) * (dt / tau_v), -max_dp, max_dp)
+            self.pressure_pa = np.clip(self.pressure_pa + dp, 0.0, self.limits_pa)
+            target = pam.contraction_weight(float(self.q_dot[0]))
+            if cfg.pam_hysteresis_time_s > 0:
+                self.pam_mode += (target - self.pam_mode) * min(1.0, dt / cfg.pam_hysteresis_time_s)
+            else:
+                self.pam_mode = target
+            self.q_ddot = self.accelerations(self.q, self.q_dot, self.pressure_pa)
+            self.q_dot = self.q_dot + dt * self.q_ddot
+            self.q = self.q + dt * self.q_dot
+            if self.q[0] < 0.0 or self.q[0] > self._stroke:
+                self.q[0] = min(max(self.q[0], 0.0), self._stroke)
+                self.q_dot[0] = 0.0
+            self.t_s += dt
+            self.scene.follow_tip(self.p_world_tip)
+
+    def body_poses(self) -> dict[str, Array]:
+        """T_world_body (4, 4) of the arm's bodies (mount, stage, seg<i>, tip)."""
+        return self.robot.body_poses(self.q)
