@@ -145,7 +145,7 @@ def _number(path: str, value: Any, name: str) -> float:
 def _build(cls: type, table: Any, path: str) -> Any:
     """Build a dataclass from a TOML table, checking every field by its annotation."""
     if not isinstance(table, dict):
-        raise DescriptionError(f"{path or 'description'}: must be a table")
+        raise DescriptionError(f"{path.rstrip('.') or 'description'}: must be a table")
     known = {f.name for f in fields(cls)}
     for key in table:
         if key not in known:

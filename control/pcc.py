@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 # Below this u = θ² the closed forms lose digits to cancellation; the series (8 terms)
 # are exact to double precision there.
-_SERIES_U = 1e-2
+_SERIES_U = 0.1
 _N_TERMS = 8
 
 

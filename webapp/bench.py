@@ -56,10 +56,34 @@ def run_bench(robot: Robot, progress: Any = None) -> dict[str, Any]:
     model_update = bench_model_update(robot)
     say("vectorized forward kinematics (5 × 100000 configurations)…")
     fk = bench_fk_batch(robot)
+    say("simulated plant at 1 kHz (2 simulated seconds)…")
+    plant = bench_plant(robot)
+    say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
+    from webapp.bench_zenoh import bench_zenoh_roundtrip
+
+    roundtrip = bench_zenoh_roundtrip(1000, robot.n_channels)
     return {
         "robot": robot.description.name,
         "nq": robot.nq,
         "chain_joints": robot.model.nq,
         "model_update_us": model_update,
         "fk_batch_per_s": fk,
+        "plant_realtime_factor": plant,
+        "zenoh_roundtrip_us": roundtrip,
     }
+
+
+def bench_plant(robot: Robot, sim_seconds: float = 2.0) -> float:
+    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process."""
+    from hw.sim.plant import SimPlant
+
+    plant = SimPlant(robot.description)
+    p = np.zeros(robot.n_channels)
+    p[0] = 0.5 * plant.limits_pa[0]
+    p[-1] = 0.8 * plant.limits_pa[-1]
+    plant.command(p, False)
+    plant.step(100)  # warm up
+    steps = int(sim_seconds / plant.config.dt_s)
+    t0 = time.perf_counter()
+    plant.step(steps)
+    return steps * plant.config.dt_s / (time.perf_counter() - t0)

@@ -10,6 +10,8 @@ import argparse
 import dataclasses
 import json
 import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -69,6 +71,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
         print(f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}")
         print(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
+        print(f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process)")
+        rt = result["zenoh_roundtrip_us"]
+        print(
+            f"zenoh_roundtrip_us p50 {rt['p50']:8.1f}   p99 {rt['p99']:8.1f}   "
+            f"(bare Zenoh p50 {rt['baseline_p50']:.1f}, p99 {rt['baseline_p99']:.1f}; "
+            f"ratio {rt['ratio_p50']:.2f})"
+        )
     return 0
 
 
@@ -149,6 +158,45 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import signal
+
+    from control.description import load_description
+    from control.model import channel_names
+    from hw.keys import Keys
+    from webapp.monitor import Monitor, render
+
+    description = load_description(args.config)
+    try:
+        keys = Keys(args.robot)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if args.seconds is not None and args.seconds <= 0:
+        raise UsageError("--seconds must be > 0")
+    monitor = Monitor(zenoh_settings(args), keys, description.n_channels)
+    names = channel_names(description)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    monitor.start()
+    deadline = None if args.seconds is None else time.monotonic() + args.seconds
+    try:
+        if args.json:
+            stop.wait(args.seconds if args.seconds is not None else 2.0)
+            print(json.dumps(monitor.snapshot()))
+            return 0
+        from rich.live import Live
+
+        with Live(render(monitor.snapshot(), args.robot, names), refresh_per_second=10) as live:
+            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                stop.wait(0.1)
+                live.update(render(monitor.snapshot(), args.robot, names))
+    except KeyboardInterrupt:
+        pass
+    finally:
+        monitor.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sopra",
@@ -188,7 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
         "channels when commands stop for --valve-timeout.",
     )
     _common(p)
-    _zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen=None)
+    # Listening on a free local port lets monitors reach the bridge directly (Zenoh peers
+    # learn each other's endpoints by gossip); peers don't forward for other peers.
+    _zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0")
     p.add_argument("--mocap-rate", type=float, default=200.0, metavar="HZ", help="default 200")
     p.add_argument("--valve-rate", type=float, default=100.0, metavar="HZ", help="default 100")
     p.add_argument(
@@ -203,6 +253,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
     p.add_argument("--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip")
     p.set_defaults(func=cmd_bridge_sim)
+
+    p = sub.add_parser(
+        "monitor",
+        help="live telemetry in the terminal (this or another machine)",
+        description="Shows the server's telemetry and events and the bridges' mocap frames "
+        "and valve state, with their rates and ages. From another machine: "
+        "--zenoh-connect tcp/HOST:7447.",
+    )
+    _common(p)
+    _zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen=None)
+    p.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S s")
+    p.add_argument(
+        "--json", action="store_true", help="print one snapshot (after --seconds, default 2 s)"
+    )
+    p.set_defaults(func=cmd_monitor)
     return parser
 
 
