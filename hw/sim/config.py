@@ -35,9 +35,9 @@ class PlantConfig:
     """True PAM static-pressure curves = description + this [Pa]."""
     pam_hysteresis_time_s: float = 0.05
     """Time constant with which the PAM's actuation mode follows the stage velocity [s]."""
-    valve_time_constant_s: float = 0.008
+    valve_time_constant_s: float = 0.005
     """First-order valve response [s]."""
-    valve_slew_pa_per_s: float = 8e6
+    valve_slew_pa_per_s: float = 1e7
     """Largest pressure rate a valve achieves [Pa/s]."""
     piston_friction_n: float = 0.15
     """Coulomb friction of the shaft, smoothed over `friction_velocity_m_s` [N]."""
@@ -48,10 +48,10 @@ class PlantConfig:
     """Bend beyond which the silicone stiffens quadratically (chosen; the chambers alone
     reach about 2 rad at their limit without gravity) [rad]."""
     bend_limit_stiffness_nm_per_rad2: float = 20.0
-    contact_stiffness_n_per_m: float = 3000.0
-    contact_damping_ns_per_m: float = 15.0
+    contact_stiffness_n_per_m: float = 10000.0
+    contact_damping_ns_per_m: float = 25.0
     contact_tangential_damping_ns_per_m: float = 5.0
-    mocap_position_noise_m: float = 0.0003
+    mocap_position_noise_m: float = 0.0005
     """Standard deviation of mocap position noise [m]."""
     mocap_rotation_noise_rad: float = 0.003
     """Standard deviation of mocap rotation noise (per axis, small angle) [rad]."""

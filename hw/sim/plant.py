@@ -65,7 +65,6 @@ class SimPlant:
         self.setpoint_pa = np.zeros(nc)
         self.gripper_closed = False
         self.pam_mode = 0.0  # 1 = contraction curve, 0 = relaxation curve
-        self.p_world_tip = self.robot.tip_pose(self.q)[:3, 3]
         self._stroke = description.prismatic.stroke_m
         self._gravity = description.gravity_m_s2
 
@@ -79,7 +78,7 @@ class SimPlant:
         self.setpoint_pa = np.clip(p, 0.0, self.limits_pa)
         if bool(gripper_closed) != self.gripper_closed:
             self.gripper_closed = bool(gripper_closed)
-            self.scene.set_gripper(self.gripper_closed, self.p_world_tip)
+            self.scene.set_gripper(self.gripper_closed, self.tip_position_m())
 
     def vent(self) -> None:
         """Safe state: all setpoints to 0 Pa (the gripper keeps its state)."""
@@ -91,7 +90,6 @@ class SimPlant:
         cfg = self.config
         robot = self.robot
         B, h, J_tip, p_tip = robot.forward_terms(q, q_dot)
-        self.p_world_tip = p_tip
         tau = self.A @ pressure_pa - robot.K @ q - robot.D @ q_dot - h
         # PAM elastic force with the lagged actuation mode (eq. 2 with memory).
         pam = robot.pam
@@ -170,7 +168,12 @@ class SimPlant:
                 self.q[0] = min(max(self.q[0], 0.0), self._stroke)
                 self.q_dot[0] = 0.0
             self.t_s += dt
-            self.scene.follow_tip(self.p_world_tip)
+            if self.scene.held is not None:
+                self.scene.follow_tip(self.tip_position_m())
+
+    def tip_position_m(self) -> Array:
+        """The tip's position at the current state [m]."""
+        return self.robot.tip_pose(self.q)[:3, 3]
 
     def body_poses(self) -> dict[str, Array]:
         """T_world_body (4, 4) of the arm's bodies (mount, stage, seg<i>, tip)."""

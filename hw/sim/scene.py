@@ -100,9 +100,10 @@ class Scene:
 
 
 def default_scene() -> Scene:
-    """The paper's set-up, scaled to this arm: the table top lies 4.5 cm below the straight
-    arm's tip, so it can only be reached with the prismatic joint extended (chosen)."""
-    table_z = -0.335
+    """The paper's set-up, scaled to this arm (chosen): the table top lies 7 cm below the
+    straight arm's tip at full contraction and the object's top 4 cm, so picking needs the
+    prismatic joint extended."""
+    table_z = -0.36
     return Scene(
         table_z_m=table_z,
         objects=[

@@ -1,0 +1,102 @@
+"""Bounded pressure allocation: generalized forces → channel pressures the hardware can make.
+
+Chambers (per segment): A_seg p = τ_seg has a one-dimensional nullspace n (for chambers at
+0°, 120°, 240°, n = (1, 1, 1): equal pressure in all three bends nothing). The minimum-norm
+solution A_seg⁺τ has negative entries; adding the multiple of n that lifts the lowest chamber
+to 0 gives the non-negative solution with the least pressure (at most two chambers work).
+If a chamber would exceed its limit, the whole segment demand is scaled down so the bending
+direction is kept, and the cut is reported. Feasible demands are met exactly.
+
+Prismatic row (paper's rule): the PAMs pull up, the piston pushes down, never both. With the
+PAM alone, a_pam (p_M − p₀(q_p, q̇_p)) = τ_p gives p_M = p₀ + τ_p / a_pam, which equals
+p_s(q, q̇) − τ'/α with τ' the demand beyond gravity: the static pressure is the PAM's
+feedforward. When that would need a negative PAM pressure, the PAMs vent and the piston
+takes over: p_pist = (τ_p + a_pam p₀)/a_pist.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class Allocation(NamedTuple):
+    """Channel pressures and how far they fall short of the demand."""
+
+    pressure_pa: Array
+    """Per channel, within [0, limit] [Pa]."""
+    delivered: Array
+    """Generalized force the pressures produce, A p − e (nq,)."""
+    unmet: Array
+    """Demand − delivered (nq,); zero when the demand was feasible."""
+    saturated: bool
+    """Some channel hit its limit (or a negative pressure would have been needed)."""
+    cut_fraction: float
+    """Largest fraction of a segment's or the prismatic joint's demand that was cut, [0, 1]."""
+
+
+class Allocator:
+    """Allocation for one actuation matrix A (nq × n_channels) in DESIGN.md's channel order."""
+
+    def __init__(self, A: Array, limits_pa: Array) -> None:
+        self.A = np.asarray(A, dtype=float)
+        self.limits_pa = np.asarray(limits_pa, dtype=float)
+        self.n_segments = (self.A.shape[0] - 1) // 2
+        self._pinv = []
+        self._null = []
+        for i in range(self.n_segments):
+            block = self.A[1 + 2 * i : 3 + 2 * i, 3 * i : 3 * i + 3]
+            _, _, vt = np.linalg.svd(block)
+            n = vt[-1]
+            if not (np.all(n > 1e-9) or np.all(n < -1e-9)):
+                raise ValueError(
+                    f"segment {i + 1}: chambers cannot bend every way with pressure alone"
+                )
+            self._pinv.append(np.linalg.pinv(block))
+            self._null.append(n / n.sum())
+        self.a_piston = float(self.A[0, -2])
+        self.a_pam = float(self.A[0, -1])
+        if not (self.a_piston > 0 > self.a_pam):
+            raise ValueError("the piston must push down (A > 0) and the PAMs pull up (A < 0)")
+
+    def allocate(self, tau: Array, pam_zero_force_pa: float) -> Allocation:
+        """Pressures for the demand τ (nq,) given the PAMs' zero-force pressure p₀ [Pa]."""
+        p = np.zeros(self.A.shape[1])
+        cut = 0.0
+        saturated = False
+        for i in range(self.n_segments):
+            lim = self.limits_pa[3 * i : 3 * i + 3]
+            raw = self._pinv[i] @ tau[1 + 2 * i : 3 + 2 * i]
+            n = self._null[i]
+            # Lift until the lowest chamber is at 0 (n > 0, summing to 1).
+            p_seg = raw + np.max(-raw / n) * n
+            over = p_seg / lim
+            if over.max() > 1.0:
+                scale = 1.0 / over.max()
+                p_seg = p_seg * scale  # scaling keeps min at 0 and the bending direction
+                cut = max(cut, 1.0 - scale)
+                saturated = True
+            p[3 * i : 3 * i + 3] = p_seg
+        tau_p = float(tau[0])
+        p_pam = pam_zero_force_pa + tau_p / self.a_pam
+        if p_pam >= 0.0:
+            if p_pam > self.limits_pa[-1]:
+                cut = max(cut, 1.0 - self.limits_pa[-1] / p_pam)
+                p_pam = self.limits_pa[-1]
+                saturated = True
+            p[-1] = p_pam
+        else:
+            p_piston = (tau_p + self.a_pam * pam_zero_force_pa) / self.a_piston
+            if p_piston > self.limits_pa[-2]:
+                cut = max(cut, 1.0 - self.limits_pa[-2] / p_piston)
+                p_piston = self.limits_pa[-2]
+                saturated = True
+            p[-2] = p_piston
+        e = np.zeros_like(tau)
+        e[0] = self.a_pam * pam_zero_force_pa
+        delivered = self.A @ p - e
+        return Allocation(p, delivered, tau - delivered, saturated, cut)

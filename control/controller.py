@@ -1,0 +1,213 @@
+"""Task-space inverse-dynamics controller with bounded pressure allocation (paper eqs. 5–8).
+
+    ẍ_ref = ẍ_des + k_p·sat(x_des − x) + k_d·(ẋ_des − ẋ) + k_i·∫sat(x_des − x)      (eq. 5)
+    q̈_ref = J⁺(ẍ_ref − J̇q̇) + (I − J⁺J)·q̈_null                                     (eq. 6)
+    τ     = B q̈_ref + K q + D q̇ + c + g                                              (eq. 8)
+    p     = bounded allocation of τ (`control.allocation`), PAM fed p_s(q, q̇)
+
+Beyond the paper: J⁺ is damped near singularities (the straight arm without the prismatic
+joint cannot move its tip vertically); the integral term (frozen while allocation
+saturates) removes the steady offset the plant's mismatch leaves; the nullspace term adds a
+weak pull toward a relaxed posture to the paper's damping −k_d q̇, because the model's K is
+cancelled in τ and a real arm softer than its model would otherwise drift in the nullspace.
+With the prismatic joint disabled it is held at its extension by a joint PD and the task
+uses the arm coordinates only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.allocation import Allocation, Allocator
+from control.model import Robot
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Controller gains and limits (SI units)."""
+
+    kp: float = 150.0
+    """Task stiffness [1/s²] (the lab's OSC used 120–170)."""
+    kd: float = 20.0
+    """Task damping [1/s]."""
+    ki: float = 200.0
+    """Task integral gain [1/s³]."""
+    integral_limit_m_s: float = 0.05
+    """Bound on each component of ∫e dt [m·s]."""
+    integral_leak_s: float = 1.0
+    """Time constant with which the integral decays while allocation saturates [s]."""
+    max_error_m: float = 0.04
+    """Position error is saturated at this length (paper: gains saturate) [m]."""
+    max_accel_m_s2: float = 6.0
+    """Bound on |ẍ_ref| [m/s²]."""
+    null_kp: float = 300
+    """Nullspace pull toward the posture [1/s²]."""
+    null_kd: float = 30
+    """Nullspace damping, the paper's τ_null = −k_d q̇ [1/s]."""
+    damping_m: float = 0.01
+    """Largest damping λ of the pseudo-inverse, used when σ_min → 0 [m]."""
+    singular_m: float = 0.02
+    """σ_min below which damping starts [m]."""
+    prismatic_kp: float = 400.0
+    """Holding the locked prismatic joint [1/s²]."""
+    prismatic_kd: float = 40.0
+    stop_margin_m: float = 0.001
+    """Within this of an end stop the prismatic joint counts as at the stop [m]."""
+    stall_s: float = 1.0
+    """Saturated allocation for this long without getting closer → target unreachable [s]."""
+
+
+class Reference(NamedTuple):
+    """Desired tip motion in the world [m, m/s, m/s²]."""
+
+    position_m: Array
+    velocity_m_s: Array
+    acceleration_m_s2: Array
+
+    @staticmethod
+    def hold(position_m: Array) -> Reference:
+        p = np.asarray(position_m, dtype=float)
+        return Reference(p.copy(), np.zeros(3), np.zeros(3))
+
+
+class ControlOutput(NamedTuple):
+    """One step's result."""
+
+    pressure_pa: Array
+    allocation: Allocation
+    p_world_tip: Array
+    tip_error_m: float
+    q_ddot_ref: Array
+    unreachable: bool
+    """The target could not be reached (saturated without progress for `stall_s`)."""
+
+
+@dataclass
+class Controller:
+    """Stateful controller (integral, stall detection); one per control loop."""
+
+    robot: Robot
+    gains: Gains = field(default_factory=Gains)
+    prismatic_enabled: bool = True
+    q_p_lock_m: float = 0.0
+    posture: Array | None = None
+
+    def __post_init__(self) -> None:
+        self.allocator = Allocator(self.robot.A, self.robot.pressure_limits_pa)
+        if self.posture is None:
+            self.posture = np.zeros(self.robot.nq)
+            self.posture[0] = 0.5 * self.robot.description.prismatic.stroke_m
+        self._integral = np.zeros(3)
+        self._stall_s = 0.0
+        self._best_error = math.inf
+        self.unreachable = False
+
+    def set_prismatic(self, enabled: bool, q_p_m: float) -> None:
+        """Enable the prismatic joint, or lock it at extension `q_p_m` [m]."""
+        stroke = self.robot.description.prismatic.stroke_m
+        self.prismatic_enabled = enabled
+        self.q_p_lock_m = min(max(q_p_m, 0.0), stroke)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the integral and stall state (new target, re-arm, mode change)."""
+        self._integral[:] = 0.0
+        self._stall_s = 0.0
+        self._best_error = math.inf
+        self.unreachable = False
+
+    def _pinv(self, J: Array) -> Array:
+        """Damped pseudo-inverse with damping that grows as σ_min falls below `singular_m`."""
+        g = self.gains
+        U, s, Vt = np.linalg.svd(J, full_matrices=False)
+        s_min = s[-1]
+        lam2 = 0.0
+        if s_min < g.singular_m:
+            lam2 = g.damping_m**2 * (1.0 - (s_min / g.singular_m) ** 2)
+        return (Vt.T * (s / (s * s + lam2))) @ U.T
+
+    def step(
+        self,
+        q: Array,
+        q_dot: Array,
+        reference: Reference,
+        dt_s: float,
+        p_world_tip: Array | None = None,
+    ) -> ControlOutput:
+        """Pressures for one control period. `p_world_tip`: measured tip (else the model's)."""
+        g = self.gains
+        robot = self.robot
+        stop: float | None = None
+        up = robot.update(q, q_dot)
+        B, c, grav, K, D, _, _ = up.dynamics
+        J = up.J_tip
+        x = up.T_world_tip[:3, 3] if p_world_tip is None else np.asarray(p_world_tip, float)
+        x_dot = J @ q_dot
+        err = reference.position_m - x
+        dist = float(np.linalg.norm(err))
+        err_sat = err if dist <= g.max_error_m else err * (g.max_error_m / dist)
+        x_ddot_ref = (
+            reference.acceleration_m_s2
+            + g.kp * err_sat
+            + g.kd * (reference.velocity_m_s - x_dot)
+            + g.ki * self._integral
+        )
+        norm = float(np.linalg.norm(x_ddot_ref))
+        if norm > g.max_accel_m_s2:
+            x_ddot_ref *= g.max_accel_m_s2 / norm
+        bias = x_ddot_ref - up.Jdot_qdot_tip
+        null = -g.null_kp * (q - self.posture) - g.null_kd * q_dot
+        null[0] = -g.null_kd * q_dot[0]  # the prismatic joint is free in the nullspace
+        q_ddot = np.zeros(robot.nq)
+        if self.prismatic_enabled:
+            Jp = self._pinv(J)
+            q_ddot = Jp @ bias + (np.eye(robot.nq) - Jp @ J) @ null
+            stop = self._prismatic_stop(float(q[0]), float(q_ddot[0]))
+        if not self.prismatic_enabled or stop is not None:
+            # Locked, or at an end stop and asked to go beyond it: hold the joint (at the
+            # stop) and do the task with the arm alone.
+            hold = self.q_p_lock_m if not self.prismatic_enabled else stop
+            q_ddot[0] = g.prismatic_kp * (hold - q[0]) - g.prismatic_kd * q_dot[0]
+            Ja = J[:, 1:]
+            Jp = self._pinv(Ja)
+            n = robot.nq - 1
+            q_ddot[1:] = Jp @ (bias - J[:, 0] * q_ddot[0]) + (np.eye(n) - Jp @ Ja) @ null[1:]
+        tau = B @ q_ddot + K @ q + D @ q_dot + c + grav
+        p0 = robot.pam.zero_force_pressure_pa(float(q[0]), float(q_dot[0]))
+        alloc = self.allocator.allocate(tau, p0)
+        self._track_progress(dist, alloc.saturated, dt_s, err_sat)
+        return ControlOutput(alloc.pressure_pa, alloc, x, dist, q_ddot, self.unreachable)
+
+    def _prismatic_stop(self, q_p: float, q_p_ddot: float) -> float | None:
+        """The end stop the prismatic joint is at and pushed beyond, else None [m]."""
+        stroke = self.robot.description.prismatic.stroke_m
+        margin = self.gains.stop_margin_m
+        if q_p <= margin and q_p_ddot < 0.0:
+            return 0.0
+        if q_p >= stroke - margin and q_p_ddot > 0.0:
+            return stroke
+        return None
+
+    def _track_progress(self, dist: float, saturated: bool, dt_s: float, err: Array) -> None:
+        g = self.gains
+        if saturated:  # anti-windup: let the integral leak instead of growing
+            self._integral *= max(0.0, 1.0 - dt_s / g.integral_leak_s)
+        else:
+            self._integral = np.clip(
+                self._integral + err * dt_s, -g.integral_limit_m_s, g.integral_limit_m_s
+            )
+        # Stall detection: saturated and no new best distance (by 1 mm) for `stall_s`.
+        if saturated and dist > self._best_error - 0.001:
+            self._stall_s += dt_s
+        else:
+            self._stall_s = 0.0
+        self._best_error = min(self._best_error, dist)
+        if self._stall_s >= g.stall_s:
+            self.unreachable = True

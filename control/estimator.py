@@ -1,0 +1,164 @@
+"""State estimation from motion capture: bodies → q, q̇.
+
+q_p is the stage's drop below the mount along the mount's −z; each segment's bending vector
+comes from the relative rotation of the frames before and after it (the stage for segment 1,
+then the end of the previous connector; connectors are straight, so the frame after a
+segment is the `seg<i>` / `tip` body): R_prev⁻¹R_next = exp([ω]×) with ω = (θy, −θx, 0), so
+(θx, θy) = (−ω_y, ω_x) from the SO(3) logarithm, smooth at θ = 0. The small twist ω_z that
+noise adds is ignored.
+
+q is the measured one (no lag); q̇ comes from an alpha-beta filter per coordinate (a
+steady-state Kalman filter of a constant-velocity model): it predicts with the last
+velocity over the capture-time step and corrects with gains α, β. It trades noise against
+lag with one number; the gains used here give a velocity bandwidth of about `bandwidth_hz`,
+enough for the arm's ~2 Hz motions while averaging the rotation noise of single frames.
+Frames are time-stamped at capture (`t_ns`), so transport jitter does not
+distort velocities.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.description import RobotDescription
+from control.rotations import log_so3, matrix_from_quat
+
+Array = NDArray[np.float64]
+
+
+class Body(NamedTuple):
+    """One mocap body as the estimator needs it."""
+
+    position_m: Array
+    wxyz: Array
+    valid: bool
+
+
+class Estimate(NamedTuple):
+    """The newest state estimate."""
+
+    q: Array
+    q_dot: Array
+    t_ns: int
+    """Capture time of the frame it comes from [ns]."""
+    seq: int
+    p_world_tip: Array
+    """Measured tip position [m]."""
+
+
+class EstimatorError(ValueError):
+    """A frame cannot be used (missing or invalid body, non-finite numbers, bad quaternion)."""
+
+
+def configuration_from_bodies(description: RobotDescription, bodies: dict[str, Body]) -> Array:
+    """q from one frame's bodies (mount, stage, seg1 … seg(n−1), tip); raises EstimatorError."""
+    names = ["mount", "stage", *[f"seg{i}" for i in range(1, description.n_segments)], "tip"]
+    rotations = []
+    positions = []
+    for name in names:
+        body = bodies.get(name)
+        if body is None:
+            raise EstimatorError(f"body {name!r} missing from the frame")
+        if not body.valid:
+            raise EstimatorError(f"body {name!r} is not valid (occluded)")
+        p = np.asarray(body.position_m, dtype=float)
+        w = np.asarray(body.wxyz, dtype=float)
+        if (
+            p.shape != (3,)
+            or w.shape != (4,)
+            or not (np.isfinite(p).all() and np.isfinite(w).all())
+        ):
+            raise EstimatorError(f"body {name!r} has a malformed or non-finite pose")
+        norm = float(np.linalg.norm(w))
+        if not 0.9 < norm < 1.1:
+            raise EstimatorError(f"body {name!r} quaternion norm {norm:.3f} is not 1")
+        rotations.append(matrix_from_quat(w))
+        positions.append(p)
+    q = np.zeros(description.nq)
+    R_mount = rotations[0]
+    # Extension along the mount's −z axis (the world's −z when the mount is level).
+    q[0] = -float(R_mount[:, 2] @ (positions[1] - positions[0]))
+    for i in range(description.n_segments):
+        omega = log_so3(rotations[1 + i].T @ rotations[2 + i])
+        q[1 + 2 * i] = -omega[1]
+        q[2 + 2 * i] = omega[0]
+    return q
+
+
+@dataclass
+class AlphaBetaFilter:
+    """Constant-velocity alpha-beta filter per coordinate, tuned by bandwidth and rate."""
+
+    alpha: float
+    beta: float
+    x: Array | None = None
+    v: Array | None = None
+
+    @staticmethod
+    def tuned(bandwidth_hz: float, rate_hz: float) -> AlphaBetaFilter:
+        """Gains of a critically damped second-order observer of natural frequency ω = 2πf:
+        at step T, α = 1 − e^{−2ωT}, β = (1 − e^{−ωT})² (Benedict–Bordner-like choice)."""
+        wt = 2.0 * math.pi * bandwidth_hz / rate_hz
+        return AlphaBetaFilter(alpha=1.0 - math.exp(-2.0 * wt), beta=(1.0 - math.exp(-wt)) ** 2)
+
+    def update(self, z: Array, dt_s: float) -> tuple[Array, Array]:
+        if self.x is None or self.v is None:
+            self.x, self.v = z.copy(), np.zeros_like(z)
+            return self.x, self.v
+        x_pred = self.x + dt_s * self.v
+        r = z - x_pred
+        self.x = x_pred + self.alpha * r
+        self.v = self.v + (self.beta / dt_s) * r
+        return self.x, self.v
+
+
+class Estimator:
+    """Frames in, (q, q̇) out; frames that are stale, repeated or invalid are refused."""
+
+    def __init__(
+        self, description: RobotDescription, rate_hz: float = 200.0, bandwidth_hz: float = 8.0
+    ) -> None:
+        self.description = description
+        self.rate_hz = rate_hz
+        self.bandwidth_hz = bandwidth_hz
+        self._filter = AlphaBetaFilter.tuned(bandwidth_hz, rate_hz)
+        self._last: Estimate | None = None
+        self.rejected = 0
+        self.last_error: str | None = None
+
+    @property
+    def estimate(self) -> Estimate | None:
+        return self._last
+
+    def reset(self) -> None:
+        """Forget the filter state (e.g. after a long mocap outage)."""
+        self._filter = AlphaBetaFilter.tuned(self.bandwidth_hz, self.rate_hz)
+        self._last = None
+
+    def update(self, seq: int, t_ns: int, bodies: dict[str, Body]) -> Estimate | None:
+        """Use one frame; returns the new estimate, or None if the frame was refused."""
+        last = self._last
+        if last is not None and (seq <= last.seq or t_ns <= last.t_ns):
+            self.rejected += 1
+            self.last_error = f"frame {seq} is not newer than frame {last.seq}"
+            return None
+        try:
+            z = configuration_from_bodies(self.description, bodies)
+        except EstimatorError as exc:
+            self.rejected += 1
+            self.last_error = str(exc)
+            return None
+        dt = (t_ns - last.t_ns) * 1e-9 if last is not None else 1.0 / self.rate_hz
+        if last is not None and dt > 0.25:
+            self.reset()  # a long gap: velocities from before it mean nothing
+        _, q_dot = self._filter.update(z, dt)
+        tip = np.asarray(bodies["tip"].position_m, dtype=float)
+        # Positions as measured (unbiased, no lag); velocities from the filter.
+        self._last = Estimate(z, q_dot.copy(), t_ns, seq, tip)
+        self.last_error = None
+        return self._last
