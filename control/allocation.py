@@ -45,6 +45,7 @@ class Allocator:
     def __init__(self, A: Array, limits_pa: Array) -> None:
         self.A = np.asarray(A, dtype=float)
         self.limits_pa = np.asarray(limits_pa, dtype=float)
+        self._limits = self.limits_pa.tolist()
         self.n_segments = (self.A.shape[0] - 1) // 2
         self._pinv = []
         self._null = []
@@ -56,8 +57,8 @@ class Allocator:
                 raise ValueError(
                     f"segment {i + 1}: chambers cannot bend every way with pressure alone"
                 )
-            self._pinv.append(np.linalg.pinv(block))
-            self._null.append(n / n.sum())
+            self._pinv.append(np.linalg.pinv(block).tolist())
+            self._null.append((n / n.sum()).tolist())
         self.a_piston = float(self.A[0, -2])
         self.a_pam = float(self.A[0, -1])
         if not (self.a_piston > 0 > self.a_pam):
@@ -65,38 +66,41 @@ class Allocator:
 
     def allocate(self, tau: Array, pam_zero_force_pa: float) -> Allocation:
         """Pressures for the demand τ (nq,) given the PAMs' zero-force pressure p₀ [Pa]."""
-        p = np.zeros(self.A.shape[1])
+        p = [0.0] * self.A.shape[1]
         cut = 0.0
         saturated = False
+        t = tau.tolist()
         for i in range(self.n_segments):
-            lim = self.limits_pa[3 * i : 3 * i + 3]
-            raw = self._pinv[i] @ tau[1 + 2 * i : 3 + 2 * i]
+            lim = self._limits[3 * i : 3 * i + 3]
+            tx, ty = t[1 + 2 * i], t[2 + 2 * i]
+            raw = [row[0] * tx + row[1] * ty for row in self._pinv[i]]
             n = self._null[i]
             # Lift until the lowest chamber is at 0 (n > 0, summing to 1).
-            p_seg = raw + np.max(-raw / n) * n
-            over = p_seg / lim
-            if over.max() > 1.0:
-                scale = 1.0 / over.max()
-                p_seg = p_seg * scale  # scaling keeps min at 0 and the bending direction
-                cut = max(cut, 1.0 - scale)
+            lift = max(-r / nk for r, nk in zip(raw, n, strict=True))
+            p_seg = [r + lift * nk for r, nk in zip(raw, n, strict=True)]
+            over = max(pk / lk for pk, lk in zip(p_seg, lim, strict=True))
+            if over > 1.0:
+                # Scaling keeps the lowest chamber at 0 and the bending direction.
+                p_seg = [pk / over for pk in p_seg]
+                cut = max(cut, 1.0 - 1.0 / over)
                 saturated = True
             p[3 * i : 3 * i + 3] = p_seg
-        tau_p = float(tau[0])
+        tau_p = t[0]
         p_pam = pam_zero_force_pa + tau_p / self.a_pam
         if p_pam >= 0.0:
-            if p_pam > self.limits_pa[-1]:
-                cut = max(cut, 1.0 - self.limits_pa[-1] / p_pam)
-                p_pam = self.limits_pa[-1]
+            if p_pam > self._limits[-1]:
+                cut = max(cut, 1.0 - self._limits[-1] / p_pam)
+                p_pam = self._limits[-1]
                 saturated = True
             p[-1] = p_pam
         else:
             p_piston = (tau_p + self.a_pam * pam_zero_force_pa) / self.a_piston
-            if p_piston > self.limits_pa[-2]:
-                cut = max(cut, 1.0 - self.limits_pa[-2] / p_piston)
-                p_piston = self.limits_pa[-2]
+            if p_piston > self._limits[-2]:
+                cut = max(cut, 1.0 - self._limits[-2] / p_piston)
+                p_piston = self._limits[-2]
                 saturated = True
             p[-2] = p_piston
-        e = np.zeros_like(tau)
-        e[0] = self.a_pam * pam_zero_force_pa
-        delivered = self.A @ p - e
-        return Allocation(p, delivered, tau - delivered, saturated, cut)
+        pressure = np.array(p)
+        delivered = self.A @ pressure
+        delivered[0] -= self.a_pam * pam_zero_force_pa  # minus e, the PAMs' elastic force
+        return Allocation(pressure, delivered, tau - delivered, saturated, cut)

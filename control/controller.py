@@ -29,6 +29,41 @@ from control.model import Robot
 Array = NDArray[np.float64]
 
 
+def smallest_eigenvalue_sym3(m: list[list[float]]) -> float:
+    """Smallest eigenvalue of a symmetric 3×3 matrix (trigonometric closed form)."""
+    p1 = m[0][1] ** 2 + m[0][2] ** 2 + m[1][2] ** 2
+    tr = (m[0][0] + m[1][1] + m[2][2]) / 3.0
+    if p1 < 1e-30:
+        return min(m[0][0], m[1][1], m[2][2])
+    p2 = (m[0][0] - tr) ** 2 + (m[1][1] - tr) ** 2 + (m[2][2] - tr) ** 2 + 2.0 * p1
+    p = math.sqrt(p2 / 6.0)
+    b = [[(m[i][j] - (tr if i == j else 0.0)) / p for j in range(3)] for i in range(3)]
+    det_b = (
+        b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+        - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+        + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0])
+    )
+    phi = math.acos(min(1.0, max(-1.0, det_b / 2.0))) / 3.0
+    return tr + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+def inverse3(m: list[list[float]]) -> Array:
+    """Inverse of a regular 3×3 matrix by its adjugate."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    return (
+        np.array(
+            [
+                [A, -(b * i - c * h), b * f - c * e],
+                [B, a * i - c * g, -(a * f - c * d)],
+                [C, -(a * h - b * g), a * e - b * d],
+            ]
+        )
+        / det
+    )
+
+
 @dataclass(frozen=True)
 class Gains:
     """Controller gains and limits (SI units)."""
@@ -51,9 +86,9 @@ class Gains:
     """Nullspace pull toward the posture [1/s²]."""
     null_kd: float = 30
     """Nullspace damping, the paper's τ_null = −k_d q̇ [1/s]."""
-    damping_m: float = 0.01
+    damping_m: float = 0.03
     """Largest damping λ of the pseudo-inverse, used when σ_min → 0 [m]."""
-    singular_m: float = 0.02
+    singular_m: float = 0.05
     """σ_min below which damping starts [m]."""
     prismatic_kp: float = 400.0
     """Holding the locked prismatic joint [1/s²]."""
@@ -126,12 +161,16 @@ class Controller:
     def _pinv(self, J: Array) -> Array:
         """Damped pseudo-inverse with damping that grows as σ_min falls below `singular_m`."""
         g = self.gains
-        U, s, Vt = np.linalg.svd(J, full_matrices=False)
-        s_min = s[-1]
-        lam2 = 0.0
-        if s_min < g.singular_m:
-            lam2 = g.damping_m**2 * (1.0 - (s_min / g.singular_m) ** 2)
-        return (Vt.T * (s / (s * s + lam2))) @ U.T
+        M = J @ J.T  # (3, 3); its eigenvalues are the squared singular values of J
+        s_min2 = max(smallest_eigenvalue_sym3(M.tolist()), 0.0)
+        lam2 = 1e-12
+        if s_min2 < g.singular_m**2:
+            lam2 += g.damping_m**2 * (1.0 - s_min2 / g.singular_m**2)
+        M[0, 0] += lam2
+        M[1, 1] += lam2
+        M[2, 2] += lam2
+        # Jᵀ(JJᵀ + λ²I)⁻¹, the same as the SVD form V·σ/(σ² + λ²)·Uᵀ.
+        return J.T @ inverse3(M.tolist())
 
     def step(
         self,
@@ -151,7 +190,7 @@ class Controller:
         x = up.T_world_tip[:3, 3] if p_world_tip is None else np.asarray(p_world_tip, float)
         x_dot = J @ q_dot
         err = reference.position_m - x
-        dist = float(np.linalg.norm(err))
+        dist = math.sqrt(float(err @ err))
         err_sat = err if dist <= g.max_error_m else err * (g.max_error_m / dist)
         x_ddot_ref = (
             reference.acceleration_m_s2
@@ -159,7 +198,7 @@ class Controller:
             + g.kd * (reference.velocity_m_s - x_dot)
             + g.ki * self._integral
         )
-        norm = float(np.linalg.norm(x_ddot_ref))
+        norm = math.sqrt(float(x_ddot_ref @ x_ddot_ref))
         if norm > g.max_accel_m_s2:
             x_ddot_ref *= g.max_accel_m_s2 / norm
         bias = x_ddot_ref - up.Jdot_qdot_tip
@@ -168,7 +207,7 @@ class Controller:
         q_ddot = np.zeros(robot.nq)
         if self.prismatic_enabled:
             Jp = self._pinv(J)
-            q_ddot = Jp @ bias + (np.eye(robot.nq) - Jp @ J) @ null
+            q_ddot = Jp @ bias + null - Jp @ (J @ null)
             stop = self._prismatic_stop(float(q[0]), float(q_ddot[0]))
         if not self.prismatic_enabled or stop is not None:
             # Locked, or at an end stop and asked to go beyond it: hold the joint (at the
@@ -177,8 +216,8 @@ class Controller:
             q_ddot[0] = g.prismatic_kp * (hold - q[0]) - g.prismatic_kd * q_dot[0]
             Ja = J[:, 1:]
             Jp = self._pinv(Ja)
-            n = robot.nq - 1
-            q_ddot[1:] = Jp @ (bias - J[:, 0] * q_ddot[0]) + (np.eye(n) - Jp @ Ja) @ null[1:]
+            null_a = null[1:]
+            q_ddot[1:] = Jp @ (bias - J[:, 0] * q_ddot[0]) + null_a - Jp @ (Ja @ null_a)
         tau = B @ q_ddot + K @ q + D @ q_dot + c + grav
         p0 = robot.pam.zero_force_pressure_pa(float(q[0]), float(q_dot[0]))
         alloc = self.allocator.allocate(tau, p0)
@@ -200,9 +239,9 @@ class Controller:
         if saturated:  # anti-windup: let the integral leak instead of growing
             self._integral *= max(0.0, 1.0 - dt_s / g.integral_leak_s)
         else:
-            self._integral = np.clip(
-                self._integral + err * dt_s, -g.integral_limit_m_s, g.integral_limit_m_s
-            )
+            lim = g.integral_limit_m_s
+            new = (self._integral + err * dt_s).tolist()
+            self._integral = np.array([min(lim, max(-lim, v)) for v in new])
         # Stall detection: saturated and no new best distance (by 1 mm) for `stall_s`.
         if saturated and dist > self._best_error - 0.001:
             self._stall_s += dt_s

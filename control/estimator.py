@@ -19,6 +19,7 @@ distort velocities.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -26,16 +27,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.description import RobotDescription
-from control.rotations import log_so3, matrix_from_quat
 
 Array = NDArray[np.float64]
 
 
 class Body(NamedTuple):
-    """One mocap body as the estimator needs it."""
+    """One mocap body as the estimator needs it (sequences of floats)."""
 
-    position_m: Array
-    wxyz: Array
+    position_m: Sequence[float]
+    wxyz: Sequence[float]
     valid: bool
 
 
@@ -55,39 +55,57 @@ class EstimatorError(ValueError):
     """A frame cannot be used (missing or invalid body, non-finite numbers, bad quaternion)."""
 
 
+def _relative_rotation_vector(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float]:
+    """(ω_x, ω_y) of the rotation from unit quaternion a to b, a⁻¹b = exp(ω/2) (wxyz).
+
+    ω = 2·atan2(|v|, w)·v/|v| for q = (w, v), w ≥ 0; the factor → 2 + (2/3)|v|² … as v → 0,
+    so this is smooth at the identity.
+    """
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    # conj(a) ⊗ b
+    w = aw * bw + ax * bx + ay * by + az * bz
+    x = aw * bx - ax * bw - ay * bz + az * by
+    y = aw * by + ax * bz - ay * bw - az * bx
+    z = aw * bz - ax * by + ay * bx - az * bw
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(x * x + y * y + z * z)
+    factor = 2.0 * math.atan2(n, w) / n if n > 1e-12 else 2.0 / w
+    return factor * x, factor * y
+
+
 def configuration_from_bodies(description: RobotDescription, bodies: dict[str, Body]) -> Array:
     """q from one frame's bodies (mount, stage, seg1 … seg(n−1), tip); raises EstimatorError."""
     names = ["mount", "stage", *[f"seg{i}" for i in range(1, description.n_segments)], "tip"]
-    rotations = []
-    positions = []
+    quats: list[tuple[float, ...]] = []
+    positions: list[tuple[float, ...]] = []
     for name in names:
         body = bodies.get(name)
         if body is None:
             raise EstimatorError(f"body {name!r} missing from the frame")
         if not body.valid:
             raise EstimatorError(f"body {name!r} is not valid (occluded)")
-        p = np.asarray(body.position_m, dtype=float)
-        w = np.asarray(body.wxyz, dtype=float)
-        if (
-            p.shape != (3,)
-            or w.shape != (4,)
-            or not (np.isfinite(p).all() and np.isfinite(w).all())
-        ):
+        p = tuple(float(v) for v in body.position_m)
+        w = tuple(float(v) for v in body.wxyz)
+        if len(p) != 3 or len(w) != 4 or not all(map(math.isfinite, p + w)):
             raise EstimatorError(f"body {name!r} has a malformed or non-finite pose")
-        norm = float(np.linalg.norm(w))
+        norm = math.sqrt(sum(v * v for v in w))
         if not 0.9 < norm < 1.1:
             raise EstimatorError(f"body {name!r} quaternion norm {norm:.3f} is not 1")
-        rotations.append(matrix_from_quat(w))
+        quats.append(tuple(v / norm for v in w))
         positions.append(p)
-    q = np.zeros(description.nq)
-    R_mount = rotations[0]
+    q = [0.0] * description.nq
     # Extension along the mount's −z axis (the world's −z when the mount is level).
-    q[0] = -float(R_mount[:, 2] @ (positions[1] - positions[0]))
+    mw, mx, my, mz = quats[0]
+    z_axis = (2 * (mx * mz + mw * my), 2 * (my * mz - mw * mx), 1 - 2 * (mx * mx + my * my))
+    d = [positions[1][k] - positions[0][k] for k in range(3)]
+    q[0] = -(z_axis[0] * d[0] + z_axis[1] * d[1] + z_axis[2] * d[2])
     for i in range(description.n_segments):
-        omega = log_so3(rotations[1 + i].T @ rotations[2 + i])
-        q[1 + 2 * i] = -omega[1]
-        q[2 + 2 * i] = omega[0]
-    return q
+        wx, wy = _relative_rotation_vector(quats[1 + i], quats[2 + i])
+        q[1 + 2 * i] = -wy  # ω = (θy, −θx, ω_z)
+        q[2 + 2 * i] = wx
+    return np.array(q)
 
 
 @dataclass

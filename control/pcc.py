@@ -18,10 +18,10 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-# Below this u = θ² the closed forms lose digits to cancellation; the series (8 terms)
+# Below this u = θ² the closed forms lose digits to cancellation; the series (7 terms)
 # are exact to double precision there.
 _SERIES_U = 0.1
-_N_TERMS = 8
+_N_TERMS = 7
 
 
 def _coefficients(first_factorial: int, derivative: int) -> tuple[float, ...]:
@@ -40,11 +40,9 @@ _F0, _F1 = (_coefficients(2, d) for d in (0, 1))
 _G0, _G1 = (_coefficients(3, d) for d in (0, 1))
 
 
-def _horner(coeffs: tuple[float, ...], u: float) -> float:
-    total = 0.0
-    for c in reversed(coeffs):
-        total = total * u + c
-    return total
+def _horner(c: tuple[float, ...], u: float) -> float:
+    """c₀ + c₁u + … + c₆u⁶, unrolled (this runs several times per model update)."""
+    return c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * (c[4] + u * (c[5] + u * c[6])))))
 
 
 def sinc_terms(u: float) -> tuple[float, float, float, float]:

@@ -49,8 +49,10 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-def run_bench(robot: Robot, progress: Any = None) -> dict[str, Any]:
+def run_bench(robot: Robot, loop_seconds: float = 10.0, progress: Any = None) -> dict[str, Any]:
     """All benchmark figures as one JSON-ready dict."""
+    from webapp.bench_loop import bench_control_step, bench_loop
+
     say = progress or (lambda _msg: None)
     say("model update (5000 calls)…")
     model_update = bench_model_update(robot)
@@ -62,6 +64,12 @@ def run_bench(robot: Robot, progress: Any = None) -> dict[str, Any]:
     from webapp.bench_zenoh import bench_zenoh_roundtrip
 
     roundtrip = bench_zenoh_roundtrip(1000, robot.n_channels)
+    say("control step: estimate + model + control + allocation (3000 frames)…")
+    control_step = bench_control_step(robot)
+    say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
+    loop = bench_loop(robot, 500.0, loop_seconds)
+    say(f"control loop at 1 kHz for {loop_seconds / 2:g} s…")
+    loop_1k = bench_loop(robot, 1000.0, loop_seconds / 2)
     return {
         "robot": robot.description.name,
         "nq": robot.nq,
@@ -70,6 +78,9 @@ def run_bench(robot: Robot, progress: Any = None) -> dict[str, Any]:
         "fk_batch_per_s": fk,
         "plant_realtime_factor": plant,
         "zenoh_roundtrip_us": roundtrip,
+        "control_step_us": control_step,
+        "loop": loop,
+        "loop_1khz": loop_1k,
     }
 
 

@@ -63,7 +63,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from webapp.bench import run_bench
 
     robot = load_robot(args.config)
-    result = run_bench(robot, progress=_stderr)
+    if args.seconds <= 0:
+        raise UsageError("--seconds must be > 0")
+    result = run_bench(robot, loop_seconds=args.seconds, progress=_stderr)
     if args.json:
         print(json.dumps(result))
     else:
@@ -78,6 +80,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"(bare Zenoh p50 {rt['baseline_p50']:.1f}, p99 {rt['baseline_p99']:.1f}; "
             f"ratio {rt['ratio_p50']:.2f})"
         )
+        cs = result["control_step_us"]
+        print(f"control_step_us   p50 {cs['p50']:8.1f}   p99 {cs['p99']:8.1f}")
+        for key in ("loop", "loop_1khz"):
+            lp = result[key]
+            print(
+                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s: "
+                f"deadline_miss_fraction {lp['deadline_miss_fraction']:.4%} "
+                f"({lp['misses']} of {lp['steps']}); compute p50 {lp['compute_us']['p50']:.0f} µs, "
+                f"p99 {lp['compute_us']['p99']:.0f} µs; start lateness p99 "
+                f"{lp['lateness_us']['p99']:.0f} µs; mocap→command p50 "
+                f"{lp['mocap_to_command_us']['p50']:.0f} µs"
+            )
     return 0
 
 
@@ -197,6 +211,25 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment_tracking(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.tracking import format_report, run_tracking
+
+    description = load_description(args.config)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    result = run_tracking(
+        description,
+        through_zenoh=args.through_zenoh,
+        shapes=args.shape or None,
+        out_dir=args.out,
+        progress=_stderr,
+        config_path=str(args.config) if args.config else None,
+    )
+    print(json.dumps(result) if args.json else format_report(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sopra",
@@ -222,7 +255,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(p)
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument(
-        "--seconds", type=float, default=5.0, metavar="S", help="control loop run length"
+        "--seconds",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="control loop run length at 500 Hz (1 kHz runs half of it; default 10)",
     )
     p.set_defaults(func=cmd_bench)
 
@@ -268,6 +305,28 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", action="store_true", help="print one snapshot (after --seconds, default 2 s)"
     )
     p.set_defaults(func=cmd_monitor)
+
+    experiment = sub.add_parser("experiment", help="reproduce the paper's experiments (simulation)")
+    experiment_sub = experiment.add_subparsers(dest="experiment", metavar="NAME", required=True)
+    p = experiment_sub.add_parser(
+        "tracking",
+        help="helix, inclined circle and vertical line, with and without the prismatic joint",
+        description="Tracks the paper's three trajectories against the simulated plant (default "
+        "mismatch and noise) and prints mean and max tip error beside the paper's hardware "
+        "figures; then again with the prismatic joint locked.",
+    )
+    _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write a PNG per run")
+    p.add_argument(
+        "--through-zenoh",
+        action="store_true",
+        help="run through `sopra bridge sim` in real time instead of lockstep in one process",
+    )
+    p.add_argument(
+        "--shape", action="append", choices=["helix", "circle", "line"], help="only these shapes"
+    )
+    p.set_defaults(func=cmd_experiment_tracking)
     return parser
 
 

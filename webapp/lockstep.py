@@ -26,9 +26,7 @@ Array = NDArray[np.float64]
 
 def frame_bodies(frame: MocapFrame) -> dict[str, Body]:
     """Estimator input from a wire frame."""
-    return {
-        b.name: Body(np.asarray(b.position_m), np.asarray(b.wxyz), b.valid) for b in frame.bodies
-    }
+    return {b.name: Body(b.position_m, b.wxyz, b.valid) for b in frame.bodies}
 
 
 @dataclass

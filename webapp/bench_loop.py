@@ -1,0 +1,107 @@
+"""Control step and control loop figures for `sopra bench`.
+
+`control_step_us`: estimator update + model + controller + allocation for one frame, in
+process. `loop`: the real `ControlLoop` on asyncio against a `sopra bridge sim` process over
+Zenoh, holding the tip, for a given time and rate; misses and timing as the loop counts them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from control.controller import Controller, Reference
+from control.estimator import Estimator
+from control.model import Robot
+from hw.keys import Keys
+from hw.link import Link
+from hw.session import ZenohSettings
+from hw.sim.config import PlantConfig
+from hw.sim.mocap import MocapSynth
+from hw.sim.plant import SimPlant
+from webapp.bench_zenoh import _free_port
+from webapp.control_loop import ControlLoop
+from webapp.lockstep import frame_bodies
+
+
+def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
+    """Per-step time of estimate + model + control + allocation [µs], on plant frames."""
+    plant = SimPlant(robot.description, PlantConfig())
+    mocap = MocapSynth(plant, plant.config, np.random.default_rng(0))
+    frames = []
+    p = np.zeros(robot.n_channels)
+    p[0], p[-1] = 20000.0, 150000.0
+    plant.command(p, False)
+    for k in range(steps):
+        plant.step(5)
+        mocap.capture(k * 5_000_000 + 1)
+        frames.extend(mocap.due(k * 5_000_000 + 10_000_000))
+    estimator = Estimator(robot.description)
+    controller = Controller(robot)
+    ref = Reference.hold(np.array([0.0, 0.0, -0.31]))
+    samples = []
+    clock = time.perf_counter
+    for frame in frames:
+        t0 = clock()
+        est = estimator.update(frame.seq, frame.t_ns, frame_bodies(frame))
+        if est is not None:
+            controller.step(est.q, est.q_dot, ref, 0.005, p_world_tip=est.p_world_tip)
+        samples.append(clock() - t0)
+    arr = np.array(samples[100:]) * 1e6
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+async def _run_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, Any]:
+    loop = asyncio.get_running_loop()
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    keys = Keys("benchloop")
+    link = Link(ZenohSettings(listen=(endpoint,)), keys, robot.n_channels, loop)
+    link.start()
+    bridge = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "webapp.cli",
+            "bridge",
+            "sim",
+            "--robot",
+            keys.robot,
+            "--zenoh-connect",
+            endpoint,
+        ],
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        control = ControlLoop(
+            Controller(robot), Estimator(robot.description), link, rate_hz=rate_hz
+        )
+        task = asyncio.create_task(control.run())
+        deadline = time.monotonic() + 20
+        while control.estimator.estimate is None:
+            if time.monotonic() > deadline or bridge.poll() is not None:
+                raise RuntimeError("the simulated bridge sent no mocap frames")
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.5)
+        control.stats.__post_init__()  # measure from here: connected and holding
+        await asyncio.sleep(seconds)
+        control.stop()
+        await task
+        summary = control.stats.summary()
+    finally:
+        bridge.terminate()
+        try:
+            bridge.wait(5)
+        except subprocess.TimeoutExpired:
+            bridge.kill()
+        link.close()
+    return {"rate_hz": rate_hz, "seconds": seconds, **summary}
+
+
+def bench_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, Any]:
+    """Run the served control loop for `seconds` at `rate_hz` and return its statistics."""
+    return asyncio.run(_run_loop(robot, rate_hz, seconds))

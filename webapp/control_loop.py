@@ -1,0 +1,243 @@
+"""The control loop: fixed rate on the asyncio loop, newest estimate in, valve command out.
+
+Each tick: take the newest mocap frame (if new) into the estimator, run the controller on the
+current reference, publish `valves/cmd` (seq +1 every step, so gaps show lost commands),
+and every few ticks `telemetry/state`. Timing is measured from the clock, not assumed:
+compute time per step, start lateness against the schedule, misses (a step that ends after
+the next tick is due; skipped ticks count too) and the latency from the frame's arrival to
+the command's publication.
+
+Safety here is the minimum the loop itself needs: with no estimate, or mocap older than
+`stale_safe_s`, it sends the safe state (all channels vented); a latched e-stop does too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.controller import Controller, ControlOutput, Reference
+from control.estimator import Estimator
+from control.trajectories import Trajectory
+from hw.link import Link
+from hw.messages import TelemetryState, ValveCommand, as_floats
+from webapp.lockstep import frame_bodies
+
+Array = NDArray[np.float64]
+SPIN_S = 0.0012
+"""The last part of each wait is slept outside asyncio, for sub-ms tick accuracy [s]."""
+
+
+@dataclass
+class LoopStats:
+    """Step timing kept for the API and `sopra bench` (last `window` steps + counters)."""
+
+    window: int = 20000
+
+    def __post_init__(self) -> None:
+        self.compute_us: deque[float] = deque(maxlen=self.window)
+        self.lateness_us: deque[float] = deque(maxlen=self.window)
+        self.latency_us: deque[float] = deque(maxlen=self.window)
+        self.steps = 0
+        self.misses = 0
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: deque[float]) -> dict[str, float | None]:
+            if not values:
+                return {"p50": None, "p99": None, "max": None}
+            arr = np.fromiter(values, float)
+            return {
+                "p50": float(np.percentile(arr, 50)),
+                "p99": float(np.percentile(arr, 99)),
+                "max": float(arr.max()),
+            }
+
+        return {
+            "steps": self.steps,
+            "misses": self.misses,
+            "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
+            "compute_us": pct(self.compute_us),
+            "lateness_us": pct(self.lateness_us),
+            "mocap_to_command_us": pct(self.latency_us),
+        }
+
+
+class ControlLoop:
+    """Runs `Controller` at `rate_hz` against a `Link`."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        estimator: Estimator,
+        link: Link,
+        rate_hz: float = 200.0,
+        telemetry_hz: float = 50.0,
+        stale_safe_s: float = 0.5,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
+        if not 1.0 <= rate_hz <= 2000.0:
+            raise ValueError(f"control rate must be in [1, 2000] Hz, got {rate_hz}")
+        self.controller = controller
+        self.estimator = estimator
+        self.link = link
+        self.rate_hz = rate_hz
+        self.period_ns = round(1e9 / rate_hz)
+        self.telemetry_every = max(1, round(rate_hz / telemetry_hz))
+        self.stale_safe_s = stale_safe_s
+        self.clock_ns = clock_ns
+        self.stats = LoopStats()
+        self.seq = 0
+        self.gripper_closed = False
+        self.estop = False
+        self.mode = "safe"
+        self.faults: list[str] = []
+        self.target_m: Array | None = None
+        self._trajectory: tuple[Trajectory, int] | None = None
+        self.last_output: ControlOutput | None = None
+        self.last_command: ValveCommand | None = None
+        self._last_seq_used = -1
+        self._frame_arrival_ns = 0
+        self._stop = asyncio.Event()
+
+    # --- commands (call on the loop thread) ------------------------------------------------
+    def set_target(self, position_m: Array) -> None:
+        """Hold the tip at a point (replaces any trajectory)."""
+        self.target_m = np.asarray(position_m, dtype=float).copy()
+        self._trajectory = None
+        self.controller.reset()
+
+    def play(self, trajectory: Trajectory) -> None:
+        """Follow a trajectory from now; afterwards hold its end point."""
+        self._trajectory = (trajectory, self.clock_ns())
+        self.target_m = trajectory.sample(trajectory.duration_s).position_m
+        self.controller.reset()
+
+    def trajectory_done(self) -> bool:
+        if self._trajectory is None:
+            return True
+        traj, t0 = self._trajectory
+        return (self.clock_ns() - t0) * 1e-9 >= traj.duration_s
+
+    def reference(self, now_ns: int) -> Reference | None:
+        if self._trajectory is not None:
+            traj, t0 = self._trajectory
+            return traj.sample((now_ns - t0) * 1e-9)
+        return None if self.target_m is None else Reference.hold(self.target_m)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    # --- the loop ----------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Tick at `rate_hz` until `stop()`."""
+        period = self.period_ns
+        next_tick = self.clock_ns()
+        while not self._stop.is_set():
+            now = self.clock_ns()
+            if now < next_tick:
+                remaining = (next_tick - now) * 1e-9
+                if remaining > SPIN_S:
+                    # asyncio's timers fire up to 1 ms late (epoll rounds up to whole ms):
+                    # wake early and sleep the rest precisely below.
+                    await asyncio.sleep(remaining - SPIN_S)
+                    continue
+                time.sleep(remaining)  # < SPIN_S; blocks the loop for that long at most
+            start = self.clock_ns()
+            self.stats.lateness_us.append((start - next_tick) / 1e3)
+            self.step(start)
+            end = self.clock_ns()
+            self.stats.compute_us.append((end - start) / 1e3)
+            self.stats.steps += 1
+            next_tick += period
+            if end > next_tick:  # ended after the next tick was due: a miss (plus skips)
+                skipped = (end - next_tick) // period
+                self.stats.misses += 1 + skipped
+                self.stats.steps += skipped
+                next_tick += skipped * period
+            await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick
+
+    def _take_frame(self) -> None:
+        latest = self.link.latest_mocap
+        if latest is None:
+            return
+        frame, arrival = latest
+        if frame.seq == self._last_seq_used:
+            return
+        self._last_seq_used = frame.seq
+        if self.estimator.update(frame.seq, frame.t_ns, frame_bodies(frame)) is not None:
+            self._frame_arrival_ns = arrival
+
+    def step(self, now_ns: int) -> None:
+        """One control period."""
+        self._take_frame()
+        est = self.estimator.estimate
+        age = self.link.mocap_age_s(now_ns)
+        pressure = np.zeros(self.controller.robot.n_channels)
+        faults = []
+        if self.estop:
+            mode = "estop"
+        elif est is None or age is None:
+            mode, faults = "safe", ["no mocap estimate"]
+        elif age > self.stale_safe_s:
+            mode, faults = "safe", [f"mocap stale ({age * 1e3:.0f} ms)"]
+        else:
+            ref = self.reference(now_ns)
+            if ref is None:
+                self.set_target(est.p_world_tip)  # first estimate: hold where we are
+                ref = Reference.hold(est.p_world_tip)
+            out = self.controller.step(
+                est.q, est.q_dot, ref, 1.0 / self.rate_hz, p_world_tip=est.p_world_tip
+            )
+            self.last_output = out
+            pressure = out.pressure_pa
+            mode = "running" if self._trajectory is not None else "holding"
+            if out.unreachable:
+                faults.append("target unreachable: holding")
+        self.seq += 1
+        cmd = ValveCommand(
+            seq=self.seq,
+            t_ns=time.time_ns(),
+            pressure_pa=as_floats(pressure),
+            gripper_closed=self.gripper_closed,
+        )
+        self.link.publish_valve_command(cmd)
+        if mode in ("running", "holding") and self._frame_arrival_ns:
+            self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
+        self.last_command = cmd
+        self.mode, self.faults = mode, faults
+        if self.seq % self.telemetry_every == 0:
+            self.link.publish_telemetry(self.telemetry(now_ns))
+
+    def telemetry(self, now_ns: int) -> TelemetryState:
+        """The current state as the wire and the API show it."""
+        est = self.estimator.estimate
+        nq = self.controller.robot.nq
+        q = est.q if est is not None else np.zeros(nq)
+        q_dot = est.q_dot if est is not None else np.zeros(nq)
+        tip = est.p_world_tip if est is not None else np.zeros(3)
+        target = self.target_m if self.target_m is not None else tip
+        measured = self.link.latest_valve_state
+        age = self.link.mocap_age_s(now_ns)
+        return TelemetryState(
+            t_ns=time.time_ns(),
+            q=as_floats(q),
+            q_dot=as_floats(q_dot),
+            tip_position_m=as_floats(tip),
+            target_position_m=as_floats(target),
+            tip_error_m=float(np.linalg.norm(target - tip)),
+            pressure_pa=list(self.last_command.pressure_pa) if self.last_command else [],
+            measured_pressure_pa=list(measured[0].pressure_pa) if measured else [],
+            prismatic_enabled=self.controller.prismatic_enabled,
+            gripper_closed=self.gripper_closed,
+            mode=self.mode,  # type: ignore[arg-type]
+            faults=list(self.faults),
+            mocap_age_s=age,
+            valve_state_age_s=(now_ns - measured[1]) * 1e-9 if measured else None,
+        )
