@@ -230,6 +230,49 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from control.description import load_description
+    from hw.keys import Keys
+    from webapp.runtime import ServeSettings
+    from webapp.serve import serve
+
+    description = load_description(args.config)
+    zenoh = zenoh_settings(args)
+    try:
+        Keys(args.robot)
+        if not 1.0 <= args.rate <= 2000.0:
+            raise ValueError(f"--rate must be in [1, 2000] Hz, got {args.rate:g}")
+        for name in ("api_port", "viser_port"):
+            port = getattr(args, name)
+            if not 1 <= port <= 65535:
+                raise ValueError(f"--{name.replace('_', '-')} must be a port 1–65535, got {port}")
+        if args.api_port == args.viser_port:
+            raise ValueError("--api-port and --viser-port must differ")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    settings = ServeSettings(
+        host=args.host,
+        api_port=args.api_port,
+        viser_port=args.viser_port,
+        zenoh_listen=zenoh.listen,
+        zenoh_connect=zenoh.connect,
+        sim=not args.no_sim,
+        rate_hz=args.rate,
+        robot=args.robot,
+        config_path=args.config,
+        data_dir=args.data_dir,
+        token=args.token,
+    )
+    try:
+        asyncio.run(serve(settings, description, say=lambda m: print(m, flush=True)))
+    except OSError as exc:
+        _stderr(f"sopra: error: {exc}")
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sopra",
@@ -237,6 +280,30 @@ def build_parser() -> argparse.ArgumentParser:
         "soft prismatic base (simulated plant by default).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "serve",
+        help="the server: control loop, 3D viewer, REST API (simulated plant by default)",
+        description="Runs the controller loop and the Zenoh link, serves the 3D viewer (viser) "
+        "and the REST API (FastAPI), and by default starts `sopra bridge sim` as a child "
+        "process. Open the printed URLs in a browser.",
+    )
+    _common(p)
+    _zenoh_flags(p, connect=None, listen=DEFAULT_ENDPOINT)
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--api-port", type=int, default=8000, metavar="PORT", help="default 8000")
+    p.add_argument("--viser-port", type=int, default=8080, metavar="PORT", help="default 8080")
+    p.add_argument("--no-sim", action="store_true", help="use real bridges, start no simulator")
+    p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
+    p.add_argument("--token", default=None, help="operator token for mutating endpoints")
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("sopra-data"),
+        metavar="DIR",
+        help="recordings and task store (default ./sopra-data)",
+    )
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser(
         "urdf", help="write the augmented-rigid-body URDF generated from the description"

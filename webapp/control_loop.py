@@ -105,6 +105,8 @@ class ControlLoop:
         self._last_seq_used = -1
         self._frame_arrival_ns = 0
         self._stop = asyncio.Event()
+        self.on_telemetry: Callable[[TelemetryState], None] | None = None
+        """Called on the loop thread with each telemetry state published."""
 
     # --- commands (call on the loop thread) ------------------------------------------------
     def set_target(self, position_m: Array) -> None:
@@ -118,6 +120,11 @@ class ControlLoop:
         self._trajectory = (trajectory, self.clock_ns())
         self.target_m = trajectory.sample(trajectory.duration_s).position_m
         self.controller.reset()
+
+    @property
+    def active_trajectory(self) -> Trajectory | None:
+        """The trajectory being followed, None while holding a point."""
+        return None if self._trajectory is None or self.trajectory_done() else self._trajectory[0]
 
     def trajectory_done(self) -> bool:
         if self._trajectory is None:
@@ -213,7 +220,14 @@ class ControlLoop:
         self.last_command = cmd
         self.mode, self.faults = mode, faults
         if self.seq % self.telemetry_every == 0:
-            self.link.publish_telemetry(self.telemetry(now_ns))
+            state = self.telemetry(now_ns)
+            self.link.publish_telemetry(state)
+            if self.on_telemetry is not None:
+                self.on_telemetry(state)
+
+    def publish_now(self) -> None:
+        """Run a step at once (e.g. to send the safe state right after an e-stop)."""
+        self.step(self.clock_ns())
 
     def telemetry(self, now_ns: int) -> TelemetryState:
         """The current state as the wire and the API show it."""

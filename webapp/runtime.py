@@ -1,0 +1,289 @@
+"""The served system's state and its one entry point: `Runtime`, living on the asyncio loop.
+
+It owns the Zenoh link, the control loop, the task runner and the telemetry fan-out for
+streams (SSE). REST handlers run on the same loop and call its methods directly; the viewer's
+thread hands requests over with `call` (loop.call_soon_threadsafe) and reads only
+`snapshot`, an immutable view replaced on every telemetry tick. Planning work that may take
+tens of milliseconds (reachability, workspace) runs on a separate `Robot` in a worker thread
+so it never shares Pinocchio data with the control loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.controller import Controller
+from control.description import RobotDescription
+from control.estimator import Estimator
+from control.model import Robot, channel_names
+from control.reach import Reach, solve_reach
+from hw.keys import Keys
+from hw.link import Link
+from hw.messages import MocapFrame, TelemetryEvent, TelemetryState
+from hw.session import DEFAULT_ENDPOINT, ZenohSettings
+from hw.sim.scene import default_scene
+from webapp.control_loop import ControlLoop
+
+Array = NDArray[np.float64]
+ARM_BODIES = {"mount", "stage", "tip"}
+
+
+@dataclass(frozen=True)
+class ServeSettings:
+    """Everything `sopra serve` is configured with."""
+
+    host: str = "127.0.0.1"
+    api_port: int = 8000
+    viser_port: int = 8080
+    zenoh_listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    zenoh_connect: tuple[str, ...] = ()
+    sim: bool = True
+    rate_hz: float = 200.0
+    robot: str = "arm0"
+    config_path: Path | None = None
+    data_dir: Path = Path("sopra-data")
+    token: str | None = None
+    workspace_samples: int = 20000
+
+
+class UnreachableTargetError(Exception):
+    """A target the arm cannot reach in the current mode (REST: 409)."""
+
+
+class SceneObjectInfo(NamedTuple):
+    """A scene object as `GET /api/scene` reports it."""
+
+    name: str
+    kind: str
+    position_m: list[float]
+    size_m: list[float]
+
+
+@dataclass
+class Snapshot:
+    """What the viewer and streams read: replaced as a whole, never mutated."""
+
+    state: TelemetryState
+    frame: MocapFrame | None
+    loop_stats: dict[str, Any] = field(default_factory=dict)
+
+
+class Runtime:
+    """One robot's served state; create, `await start()`, use on the loop, `await stop()`."""
+
+    def __init__(self, settings: ServeSettings, description: RobotDescription) -> None:
+        self.settings = settings
+        self.description = description
+        self.robot = Robot(description)
+        self.planner = Robot(description)  # the worker thread's own Pinocchio data
+        self.keys = Keys(settings.robot)
+        self.channel_names = channel_names(description)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.link: Link | None = None
+        self.control: ControlLoop | None = None
+        self.events: deque[TelemetryEvent] = deque(maxlen=200)
+        self._streams: set[asyncio.Queue[TelemetryState]] = set()
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="planner")
+        self._tasks: list[asyncio.Task[Any]] = []
+        self.snapshot: Snapshot | None = None
+        self.scene_catalog = {o.name: o for o in default_scene().objects}
+        self.started_ns = time.time_ns()
+        self.tasks: Any = None
+        """The `TaskRunner` (set by the composition root)."""
+        self.on_change: list[Callable[[str], None]] = []
+        """Called on the loop thread after mode/target/prismatic changes (e.g. the viewer)."""
+
+    # --- life cycle -----------------------------------------------------------------------
+    async def start(self) -> None:
+        self.loop = asyncio.get_running_loop()
+        # Planning threads hold the GIL for at most this long at a time, so the control loop
+        # waits well under a period for it (the default is 5 ms).
+        sys.setswitchinterval(0.0005)
+        zenoh = ZenohSettings(
+            listen=self.settings.zenoh_listen, connect=self.settings.zenoh_connect
+        )
+        self.link = Link(
+            zenoh,
+            self.keys,
+            self.description.n_channels,
+            self.loop,
+            on_alive=lambda name, alive: self.event(
+                "link", f"{name} bridge {'appeared' if alive else 'lost'}"
+            ),
+        )
+        self.link.start()
+        controller = Controller(self.robot)
+        self.control = ControlLoop(
+            controller, Estimator(self.description), self.link, rate_hz=self.settings.rate_hz
+        )
+        self.control.on_telemetry = self._on_telemetry
+        self._tasks.append(asyncio.create_task(self.control.run(), name="control-loop"))
+        self.event("mode", "server started")
+
+    async def stop(self) -> None:
+        if self.control is not None:
+            self.control.stop()
+        for task in self._tasks:
+            try:
+                await asyncio.wait_for(task, 2.0)
+            except (TimeoutError, asyncio.CancelledError):
+                task.cancel()
+        if self.link is not None:
+            self.link.close()
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    # --- calls from other threads -------------------------------------------------------------
+    def call(self, fn: Callable[..., Any], *args: Any) -> None:
+        """Run `fn(*args)` on the loop thread (from viser callbacks); errors become events."""
+        assert self.loop is not None
+
+        def guarded() -> None:
+            try:
+                fn(*args)
+            except Exception as exc:  # a viewer request must never kill the loop
+                self.event("error", f"{getattr(fn, '__name__', 'request')}: {exc}")
+
+        self.loop.call_soon_threadsafe(guarded)
+
+    async def in_planner(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run planning work on the worker thread with the planner's own robot."""
+        assert self.loop is not None
+        return await self.loop.run_in_executor(self._executor, fn, *args)
+
+    # --- telemetry and events --------------------------------------------------------------
+    def _on_telemetry(self, state: TelemetryState) -> None:
+        frame = self.link.latest_mocap[0] if self.link and self.link.latest_mocap else None
+        self.snapshot = Snapshot(state, frame)
+        for queue in list(self._streams):
+            if queue.full():
+                queue.get_nowait()  # slow reader: drop its oldest, never block the loop
+            queue.put_nowait(state)
+
+    def subscribe(self) -> asyncio.Queue[TelemetryState]:
+        queue: asyncio.Queue[TelemetryState] = asyncio.Queue(maxsize=32)
+        self._streams.add(queue)
+        return queue
+
+    def unsubscribe(self, queue: asyncio.Queue[TelemetryState]) -> None:
+        self._streams.discard(queue)
+
+    def event(self, kind: str, detail: str, **data: Any) -> None:
+        """Record and publish a `telemetry/events` message."""
+        ev = TelemetryEvent(t_ns=time.time_ns(), kind=kind, detail=detail, data=data)
+        self.events.append(ev)
+        if self.link is not None and self.link.is_open:
+            with contextlib.suppress(Exception):  # events must not fail their caller
+                self.link.publish_event(ev)
+        for callback in self.on_change:
+            callback(kind)
+
+    # --- state ---------------------------------------------------------------------------
+    def state(self) -> TelemetryState:
+        assert self.control is not None
+        return self.control.telemetry(time.monotonic_ns())
+
+    def scene_objects(self) -> list[SceneObjectInfo]:
+        """Scene objects at their newest mocap poses (kinds and sizes from the catalog)."""
+        positions: dict[str, list[float]] = {}
+        latest = self.link.latest_mocap if self.link else None
+        if latest is not None:
+            positions = {
+                b.name: list(b.position_m)
+                for b in latest[0].bodies
+                if b.valid and b.name not in ARM_BODIES and not b.name.startswith("seg")
+            }
+        out = []
+        for name, obj in self.scene_catalog.items():
+            pos = positions.get(name, [float(v) for v in obj.position_m])
+            out.append(SceneObjectInfo(name, obj.kind, pos, [float(v) for v in obj.size_m]))
+        return out
+
+    # --- commands (loop thread) ------------------------------------------------------------
+    def _require_control(self) -> ControlLoop:
+        if self.control is None:
+            raise RuntimeError("the server is not started")
+        return self.control
+
+    async def check_reach(self, position_m: Array) -> Reach:
+        """Reachability of a target in the current mode (prismatic on, or locked)."""
+        control = self._require_control()
+        ctl = control.controller
+        est = control.estimator.estimate
+        q_start = est.q if est is not None else None
+        return await self.in_planner(
+            lambda: solve_reach(
+                self.planner,
+                position_m,
+                q_start,
+                prismatic_enabled=ctl.prismatic_enabled,
+                q_p_lock_m=ctl.q_p_lock_m,
+            )
+        )
+
+    async def set_target(self, position_m: Array, check: bool = True) -> None:
+        """Hold the tip at a point; raises UnreachableTargetError when it cannot be reached."""
+        control = self._require_control()
+        p = np.asarray(position_m, dtype=float)
+        if p.shape != (3,) or not np.isfinite(p).all():
+            raise ValueError("position_m must be 3 finite numbers [m]")
+        if check:
+            reach = await self.check_reach(p)
+            if not reach.reachable:
+                raise UnreachableTargetError(
+                    f"target {np.round(p, 4).tolist()} m unreachable: {reach.reason}"
+                )
+        control.set_target(p)
+        self.event("target", f"target set to {np.round(p, 4).tolist()} m")
+
+    def set_prismatic(self, enabled: bool) -> None:
+        control = self._require_control()
+        est = control.estimator.estimate
+        q_p = float(est.q[0]) if est is not None else 0.0
+        if enabled == control.controller.prismatic_enabled:
+            return
+        control.controller.set_prismatic(enabled, q_p)
+        if est is not None and control.target_m is not None and not enabled:
+            control.set_target(est.p_world_tip)  # don't chase a target the lock forbids
+        self.event(
+            "mode",
+            "prismatic joint enabled"
+            if enabled
+            else f"prismatic joint locked at {q_p * 100:.1f} cm",
+        )
+
+    def set_gripper(self, closed: bool) -> None:
+        control = self._require_control()
+        if control.gripper_closed != closed:
+            control.gripper_closed = closed
+            self.event("gripper", "gripper closed" if closed else "gripper opened")
+
+    def estop(self) -> None:
+        """Latch the safe state at once (all channels vented until `reset`)."""
+        control = self._require_control()
+        if not control.estop:
+            control.estop = True
+            control.publish_now()
+            self.event("fault", "e-stop latched: all channels vented")
+
+    def reset(self) -> bool:
+        """Re-arm from the measured state: hold the current tip (no jump to an old target)."""
+        control = self._require_control()
+        est = control.estimator.estimate
+        if est is None:
+            return False
+        control.set_target(est.p_world_tip)
+        control.estop = False
+        self.event("mode", "re-armed: holding the current pose")
+        return True
