@@ -1,0 +1,49 @@
+"""Fixtures of the API tests: the live server (`sopra_api_harness.LiveServer`), shared by the
+session, an httpx client on it, and `arm`, which puts the arm back after a test."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import httpx
+import pytest
+from sopra_api_harness import LiveServer, wait_for
+
+from webapp.tasks import FINAL
+
+
+@pytest.fixture(scope="session")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
+    """The live server, shared by all API tests (started once, ~3 s)."""
+    server = LiveServer(tmp_path_factory.mktemp("api") / "bridge.stderr")
+    try:
+        server.start()
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="session")
+def http(live: LiveServer) -> Iterator[httpx.Client]:
+    """An httpx client on the live server's base URL."""
+    with httpx.Client(base_url=live.base_url, timeout=10.0) as client:
+        yield client
+
+
+@pytest.fixture
+def arm(live: LiveServer, http: httpx.Client) -> Iterator[httpx.Client]:
+    """The client, with the arm put back afterwards: no task running, re-armed, prismatic on,
+    gripper open, holding."""
+    yield http
+    runner, runtime = live.runner, live.runtime
+    assert runner is not None and runtime is not None
+    for task in live.call(runner.list):
+        if task.status not in FINAL:
+            http.delete(f"/api/tasks/{task.id}")
+    wait_for(lambda: all(t.status in FINAL for t in live.call(runner.list)), 5.0, "tasks to stop")
+    state = http.get("/api/state").json()
+    if state["mode"] == "estop":
+        assert http.post("/api/reset").status_code == 200
+    assert http.put("/api/prismatic", json={"enabled": True}).status_code == 200
+    assert http.put("/api/gripper", json={"closed": False}).status_code == 200
+    wait_for(lambda: http.get("/api/state").json()["mode"] == "holding", 5.0, "holding")

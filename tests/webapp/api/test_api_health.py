@@ -1,0 +1,159 @@
+"""Read-only endpoints against the live server: health, config, state, scene, events, the
+landing page, the OpenAPI document, and JSON errors for unknown routes and methods."""
+
+from __future__ import annotations
+
+import math
+
+import httpx
+from sopra_api_harness import LiveServer
+
+from hw.messages import TelemetryState
+
+STATE_FIELDS = set(TelemetryState.__struct_fields__)
+
+
+def test_health_reports_live_links(http: httpx.Client) -> None:
+    """With the simulated bridge running, both bridges are alive and mocap is fresh."""
+    r = http.get("/api/health")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["status"] == "ok"
+    assert body["valves_alive"] is True
+    assert body["mocap_alive"] is True
+    assert 0.0 <= body["mocap_age_s"] < 0.5
+    assert body["mode"] == "holding"
+    assert body["faults"] == []
+
+
+def test_config_gives_viewer_port_and_channels(live: LiveServer, http: httpx.Client) -> None:
+    """The landing page builds the 3D view's link from `viser_port`."""
+    r = http.get("/api/config")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["viser_port"] == live.settings.viser_port
+    assert body["robot"] == live.settings.robot
+    assert body["channel_names"][-2:] == ["piston", "pam"]
+    assert len(body["channel_names"]) == 8
+    assert body["token_required"] is False
+
+
+def test_state_has_every_telemetry_field_and_loop_stats(http: httpx.Client) -> None:
+    """GET /api/state is the telemetry/state message plus `loop`."""
+    r = http.get("/api/state")
+    assert r.status_code == 200
+    body = r.json()
+    assert set(body) >= STATE_FIELDS
+    assert len(body["q"]) == len(body["q_dot"]) == 5
+    assert len(body["tip_position_m"]) == len(body["target_position_m"]) == 3
+    assert len(body["pressure_pa"]) == 8
+    assert len(body["measured_pressure_pa"]) == 8
+    assert body["mode"] == "holding"
+    assert math.isfinite(body["tip_error_m"]) and body["tip_error_m"] < 0.05
+    loop = body["loop"]
+    assert loop["steps"] > 0
+    assert {"misses", "deadline_miss_fraction", "compute_us", "lateness_us"} <= set(loop)
+
+
+def test_scene_lists_table_object_and_containers(http: httpx.Client) -> None:
+    """Every scene object has a known kind and 3-vectors; there is a table and an object."""
+    r = http.get("/api/scene")
+    assert r.status_code == 200
+    objects = r.json()["objects"]
+    kinds = {o["kind"] for o in objects}
+    assert {"table", "object", "container"} == kinds
+    for o in objects:
+        assert set(o) == {"name", "kind", "position_m", "size_m"}
+        assert len(o["position_m"]) == 3 and len(o["size_m"]) == 3
+
+
+def test_events_lists_the_bridges_appearing(http: httpx.Client) -> None:
+    """The runtime's events are readable, newest last, limited by `limit`."""
+    r = http.get("/api/telemetry/events", params={"limit": 200})
+    assert r.status_code == 200
+    details = [e["detail"] for e in r.json()["events"]]
+    assert "server started" in details
+    assert any("bridge appeared" in d for d in details)
+    assert len(http.get("/api/telemetry/events", params={"limit": 1}).json()["events"]) == 1
+    bad = http.get("/api/telemetry/events", params={"limit": 0})
+    assert bad.status_code == 422
+    assert bad.json()["detail"].startswith("invalid request: query parameter limit:")
+
+
+def test_landing_page_links_docs_and_viewer(http: httpx.Client) -> None:
+    """GET / is HTML with links to /docs and to the 3D view, fed by the SSE stream."""
+    r = http.get("/")
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("text/html")
+    page = r.text
+    assert 'href="/docs"' in page
+    assert "viewer-link" in page and "viser_port" in page
+    assert "/api/telemetry/stream" in page and "EventSource" in page
+
+
+def test_openapi_lists_every_path(http: httpx.Client) -> None:
+    """/openapi.json documents all the routes; /docs serves the Swagger UI."""
+    r = http.get("/openapi.json")
+    assert r.status_code == 200
+    paths = r.json()["paths"]
+    expected = {
+        "/api/health": {"get"},
+        "/api/config": {"get"},
+        "/api/state": {"get"},
+        "/api/scene": {"get"},
+        "/api/target": {"get", "put"},
+        "/api/prismatic": {"get", "put"},
+        "/api/gripper": {"get", "put"},
+        "/api/workspace": {"get"},
+        "/api/workspace/mesh.glb": {"get"},
+        "/api/tasks": {"get", "post"},
+        "/api/tasks/{task_id}": {"get", "delete"},
+        "/api/estop": {"post"},
+        "/api/reset": {"post"},
+        "/api/telemetry/stream": {"get"},
+        "/api/telemetry/events": {"get"},
+    }
+    for path, methods in expected.items():
+        assert path in paths, path
+        assert methods <= set(paths[path]), (path, set(paths[path]))
+    put_target = paths["/api/target"]["put"]["responses"]
+    assert {"200", "409", "422"} <= set(put_target)
+    docs = http.get("/docs")
+    assert docs.status_code == 200 and "swagger" in docs.text.lower()
+
+
+def test_unknown_route_is_json_404(http: httpx.Client) -> None:
+    """An unknown route answers JSON naming the route and pointing to /docs."""
+    r = http.get("/api/nope")
+    assert r.status_code == 404
+    assert r.headers["content-type"] == "application/json"
+    assert r.json() == {"detail": "no such route: GET /api/nope (the API is listed at /docs)"}
+
+
+def test_wrong_method_is_json_405(http: httpx.Client) -> None:
+    """A known route with the wrong method names the allowed ones."""
+    r = http.post("/api/health")
+    assert r.status_code == 405
+    assert r.json() == {"detail": "POST is not allowed on /api/health (allowed: GET)"}
+
+
+def test_unexpected_error_is_json_500_and_the_server_keeps_running(
+    live: LiveServer, http: httpx.Client
+) -> None:
+    """A bug behind a route answers a JSON 500 naming the error; the next request works."""
+    runtime = live.runtime
+
+    def broken() -> None:
+        raise RuntimeError("scene catalog corrupted")
+
+    live.call(lambda: setattr(runtime, "scene_objects", broken))
+    try:
+        r = http.get("/api/scene")
+    finally:
+        live.call(lambda: delattr(runtime, "scene_objects"))
+    assert r.status_code == 500
+    assert r.json() == {
+        "detail": "internal error (RuntimeError: scene catalog corrupted); the server keeps running"
+    }
+    assert http.get("/api/scene").status_code == 200
+    assert http.get("/api/health").json()["mode"] == "holding"

@@ -1,0 +1,51 @@
+"""E-stop and re-arm against the live server."""
+
+from __future__ import annotations
+
+import httpx
+from sopra_api_harness import LiveServer, wait_for
+
+VENTED_PA = 100.0
+"""Measured pressure below which a channel counts as vented [Pa]."""
+
+
+def test_estop_vents_everything_and_reset_rearms(arm: httpx.Client) -> None:
+    """E-stop: mode estop, every commanded pressure 0 at once, measured ones follow; reset
+    holds the current pose."""
+    r = arm.post("/api/estop")
+    assert r.status_code == 200
+    assert r.json() == {
+        "mode": "estop",
+        "detail": "e-stop latched: all channels vented; POST /api/reset re-arms",
+    }
+    state = arm.get("/api/state").json()
+    assert state["mode"] == "estop"
+    assert state["pressure_pa"] == [0.0] * 8
+    wait_for(
+        lambda: max(arm.get("/api/state").json()["measured_pressure_pa"]) < VENTED_PA,
+        3.0,
+        "the measured pressures to vent",
+    )
+    assert arm.post("/api/estop").status_code == 200  # latching twice is harmless
+    r = arm.post("/api/reset")
+    assert r.status_code == 200
+    assert r.json() == {"mode": "holding", "detail": "re-armed: holding the current pose"}
+    state = arm.get("/api/state").json()
+    assert state["mode"] == "holding"
+    assert state["tip_error_m"] < 0.02
+
+
+def test_reset_without_estimate_is_409(live: LiveServer, arm: httpx.Client) -> None:
+    """Without a mocap estimate there is no pose to re-arm from: 409 saying what to check."""
+    runtime = live.runtime
+    assert runtime is not None
+    live.call(lambda: setattr(runtime, "reset", lambda: False))
+    try:
+        r = arm.post("/api/reset")
+    finally:
+        live.call(lambda: delattr(runtime, "reset"))
+    assert r.status_code == 409
+    assert r.json() == {
+        "detail": "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
+        "running? see GET /api/health)"
+    }

@@ -1,0 +1,110 @@
+"""`create_app(runtime, runner)`: the FastAPI application of `sopra serve`.
+
+It runs on the runtime's loop (uvicorn as a task), so handlers call the runtime directly;
+all of them are `async` for that reason. Routes live under `/api` (one router per
+resource), the landing page at `/`, the OpenAPI document at `/openapi.json`, docs at `/docs`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib import metadata
+from pathlib import Path
+
+from fastapi import APIRouter, FastAPI, HTTPException
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from webapp.api import (
+    config,
+    errors,
+    gripper,
+    health,
+    prismatic,
+    safety,
+    scene,
+    state,
+    target,
+    tasks,
+    telemetry,
+    workspace,
+)
+from webapp.api.workspace_cache import WorkspaceCache
+from webapp.runtime import Runtime
+from webapp.tasks import TaskRunner
+
+STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+"""The repository's `static/` (landing page, meshes)."""
+MAX_BODY_BYTES = 64 * 1024
+"""Largest request body accepted; every request here is a few hundred bytes."""
+ROUTERS = (health, config, state, scene, target, prismatic, gripper, workspace, tasks, safety)
+DESCRIPTION = """\
+REST API of **sopra-teleop**, the teleoperation server of the SoPrA soft arm on its soft
+prismatic base. SI units everywhere (m, Pa, s, rad); world frame z up, origin at the mount.
+
+Errors are JSON `{"detail": "..."}`; validation errors (422) add `errors`, one per field.
+With `sopra serve --token`, mutating requests need `Authorization: Bearer <token>`
+(the e-stop never does).
+"""
+
+
+def _version() -> str:
+    try:
+        return metadata.version("sopra-teleop")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def close_streams(app: FastAPI) -> None:
+    """End the telemetry streams (call before stopping uvicorn: it waits for open responses)."""
+    app.state.streams_closing.set()
+
+
+def create_app(
+    runtime: Runtime, runner: TaskRunner, *, workspace_cache: WorkspaceCache | None = None
+) -> FastAPI:
+    """The API on `runtime` (started) and `runner`; the workspace is computed at startup."""
+    cache = workspace_cache or WorkspaceCache(runtime, runtime.settings.workspace_samples)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        control = runtime.control
+        cache.start(first=control.controller.prismatic_enabled if control else True)
+        try:
+            yield
+        finally:
+            close_streams(app)
+            await cache.close()
+
+    app = FastAPI(
+        title="sopra-teleop",
+        version=_version(),
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.runtime = runtime
+    app.state.runner = runner
+    app.state.workspace = cache
+    app.state.streams_closing = asyncio.Event()
+    app.state.loop_summary = state.LoopSummaryCache()
+    errors.install(app, MAX_BODY_BYTES)
+
+    api = APIRouter(prefix="/api")
+    for module in ROUTERS:
+        api.include_router(module.router)
+    api.include_router(telemetry.router)
+    app.include_router(api)
+
+    @app.get("/", response_class=FileResponse, tags=["landing page"])
+    async def landing_page() -> FileResponse:
+        """Live status, links to the 3D view and to these docs."""
+        page = STATIC_DIR / "index.html"
+        if not page.is_file():
+            raise HTTPException(404, f"landing page not found at {page}")
+        return FileResponse(page, media_type="text/html")
+
+    if STATIC_DIR.is_dir():
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return app

@@ -1,0 +1,30 @@
+"""`GET /api/health`: liveness and link status, cheap enough to poll."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter
+
+from webapp.api.deps import ControlDep, RuntimeDep
+from webapp.api.schemas import HealthPublic
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/health", response_model=HealthPublic)
+async def health(runtime: RuntimeDep, control: ControlDep) -> HealthPublic:
+    """The server answers; are the valve and mocap bridges there, how old is mocap?"""
+    link = runtime.link
+    now = time.monotonic_ns()
+    measured = link.latest_valve_state if link is not None else None
+    return HealthPublic(
+        valves_alive=bool(link and link.valves_alive),
+        mocap_alive=bool(link and link.mocap_alive),
+        mocap_age_s=link.mocap_age_s(now) if link is not None else None,
+        valve_state_age_s=(now - measured[1]) * 1e-9 if measured else None,
+        mode=control.mode,
+        faults=list(control.faults),
+        robot=runtime.settings.robot,
+        uptime_s=(time.time_ns() - runtime.started_ns) * 1e-9,
+    )

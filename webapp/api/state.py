@@ -1,0 +1,89 @@
+"""`GET /api/state`: the telemetry/state message, fresh, plus the control loop's timing."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request
+
+from webapp.api.deps import ControlDep, RuntimeDep
+from webapp.api.schemas import StatePublic
+from webapp.control_loop import ControlLoop, LoopStats
+
+router = APIRouter(tags=["state"])
+LOOP_SUMMARY_TTL_S = 0.5
+"""The loop statistics in a state are at most this old [s]."""
+
+
+class LoopSummaryCache:
+    """`LoopStats.summary()` off the loop thread, reused for `LOOP_SUMMARY_TTL_S`.
+
+    On full windows (20 000 steps) the percentiles take ~6 ms: on the loop that would be more
+    than a control period per request. Here the loop thread only copies the windows (~0.5 ms)
+    and a worker thread computes.
+    """
+
+    def __init__(self) -> None:
+        self._value: dict[str, Any] | None = None
+        self._at = -float("inf")
+        self._pending: asyncio.Future[dict[str, Any]] | None = None
+
+    async def get(self, control: ControlLoop) -> dict[str, Any]:
+        if self._value is not None and time.monotonic() - self._at < LOOP_SUMMARY_TTL_S:
+            return self._value
+        if self._pending is None:
+            stats = control.stats
+            copy = (
+                stats.window,
+                stats.steps,
+                stats.misses,
+                list(stats.compute_us),
+                list(stats.lateness_us),
+                list(stats.latency_us),
+            )
+            self._pending = asyncio.ensure_future(asyncio.to_thread(_summary, *copy))
+        pending = self._pending
+        try:
+            value = await asyncio.shield(pending)
+        finally:
+            if self._pending is pending and pending.done():
+                self._pending = None
+        self._value, self._at = value, time.monotonic()
+        return value
+
+
+def _summary(
+    window: int,
+    steps: int,
+    misses: int,
+    compute_us: list[float],
+    lateness_us: list[float],
+    latency_us: list[float],
+) -> dict[str, Any]:
+    stats = LoopStats(window)
+    stats.steps, stats.misses = steps, misses
+    stats.compute_us.extend(compute_us)
+    stats.lateness_us.extend(lateness_us)
+    stats.latency_us.extend(latency_us)
+    return stats.summary()
+
+
+async def get_loop_summary(request: Request) -> LoopSummaryCache:
+    return request.app.state.loop_summary
+
+
+@router.get("/state", response_model=StatePublic)
+async def state(
+    runtime: RuntimeDep,
+    control: ControlDep,
+    loop_summary: Annotated[LoopSummaryCache, Depends(get_loop_summary)],
+) -> dict[str, Any]:
+    """Configuration, tip and target [m], pressures [Pa], mode, faults, ages [s], and `loop`:
+    the control loop's steps, misses and timing percentiles [µs] (at most 0.5 s old)."""
+    loop = await loop_summary.get(control)
+    current = runtime.state()
+    out = {name: getattr(current, name) for name in current.__struct_fields__}
+    out["loop"] = loop
+    return out
