@@ -1,0 +1,297 @@
+"""The viewer against a live system (real Runtime, real `sopra bridge sim` over Zenoh), driven
+through viser's real websocket protocol by fake browsers.
+
+Figures measured here are printed (`pytest -s` shows them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser._messages as vm
+from viewer_live_system import LiveSystem, port_is_free
+from viser_ws_client import BrowserClient, Msg
+
+from webapp.tasks import FINAL
+from webapp.viewer.arm_view import SEGMENTS_NAME
+from webapp.viewer.viewer import LOOK_AT_M, Viewer
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSystem]:
+    system = LiveSystem(Path(tmp_path_factory.mktemp("viewer")))
+    try:
+        system.start()
+        yield system
+    finally:
+        system.stop()
+
+
+def target(live: LiveSystem) -> np.ndarray:
+    snap = live.runtime.snapshot
+    assert snap is not None
+    return np.array(snap.state.target_position_m)
+
+
+def tip(live: LiveSystem) -> np.ndarray:
+    snap = live.runtime.snapshot
+    assert snap is not None
+    return np.array(snap.state.tip_position_m)
+
+
+def is_position(name: str, p: np.ndarray, tol_m: float = 1e-4):
+    def pred(m: Msg) -> bool:
+        return (
+            m["type"] == "SetPositionMessage"
+            and m["name"] == name
+            and float(np.linalg.norm(np.array(m["position"]) - p)) < tol_m
+        )
+
+    return pred
+
+
+def port(live: LiveSystem) -> int:
+    assert live.viewer is not None
+    return live.viewer.port
+
+
+def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveSystem) -> None:
+    """A drag through the websocket moves the runtime's target; the plant follows within
+    5 mm; a second browser receives the gizmo's new position."""
+
+    async def scenario() -> float:
+        async with BrowserClient(port(live)) as a, BrowserClient(port(live)) as b:
+            name = await a.node_name("TransformControlsMessage")
+            start = target(live)
+            goal = start + np.array([0.0, -0.02, 0.0])
+            path = [tuple(start + (goal - start) * s) for s in np.linspace(0.2, 1.0, 6)]
+            t_drag = time.monotonic()
+            await a.drag(name, path)  # type: ignore[arg-type]
+            await b.wait_for(is_position(name, goal), timeout_s=3.0, after_s=t_drag)
+            live.wait(
+                lambda: (
+                    live.runtime.control is not None
+                    and live.runtime.control.target_m is not None
+                    and np.allclose(live.runtime.control.target_m, goal, atol=1e-9)
+                ),
+                "the runtime's target to be the dragged position",
+                3.0,
+            )
+            live.wait(
+                lambda: np.linalg.norm(tip(live) - goal) < 0.005,
+                "the tip to reach the dragged target",
+                10.0,
+            )
+            return time.monotonic() - t_drag
+
+    seconds = asyncio.run(scenario())
+    print(f"\ndrag → tip within 5 mm of the new target after {seconds:.2f} s")
+
+
+def test_refused_drag_snaps_back_and_tells_the_dragger(live: LiveSystem) -> None:
+    """An unreachable drag target leaves the runtime's target alone, the gizmo returns to
+    it and the dragging browser gets a notification."""
+
+    async def scenario() -> None:
+        async with BrowserClient(port(live)) as a:
+            name = await a.node_name("TransformControlsMessage")
+            before = target(live)
+            t_drag = time.monotonic()
+            await a.drag(name, [(0.3, 0.3, 0.1)])
+            note = await a.wait_for(
+                lambda m: m["type"] == "NotificationShowMessage", timeout_s=3.0, after_s=t_drag
+            )
+            assert "unreachable" in note["props"]["body"]
+            await a.wait_for(is_position(name, before, 2e-3), timeout_s=3.0, after_s=t_drag)
+            assert np.linalg.norm(target(live) - before) < 2e-3
+
+    asyncio.run(scenario())
+
+
+def test_gizmo_follows_a_target_set_elsewhere(live: LiveSystem) -> None:
+    """A target set on the runtime (as REST does) moves the gizmo in every browser."""
+
+    async def scenario() -> None:
+        async with BrowserClient(port(live)) as a:
+            name = await a.node_name("TransformControlsMessage")
+            goal = target(live) + np.array([0.0, 0.015, 0.0])
+            t_set = time.monotonic()
+            live.run(live.runtime.set_target(goal))
+            await a.wait_for(is_position(name, goal), timeout_s=3.0, after_s=t_set)
+
+    asyncio.run(scenario())
+
+
+def test_arm_mesh_updates_at_30_hz_and_camera_frames_the_arm(live: LiveSystem) -> None:
+    """A browser receives ≥ 30 arm-mesh vertex updates per second; the initial camera looks
+    at the arm from about 0.6 m."""
+
+    async def scenario() -> int:
+        async with BrowserClient(port(live)) as a:
+            look = await a.wait_for(lambda m: m["type"] == "SetCameraLookAtMessage")
+            position = await a.wait_for(lambda m: m["type"] == "SetCameraPositionMessage")
+            assert np.allclose(look["look_at"], LOOK_AT_M)
+            assert 0.5 < np.linalg.norm(np.subtract(position["position"], look["look_at"])) < 0.8
+            await asyncio.sleep(0.5)  # past the replayed backlog
+            t0 = time.monotonic()
+            await asyncio.sleep(1.0)
+            return sum(
+                1
+                for t, m in a.received
+                if t0 <= t < t0 + 1.0
+                and m["type"] == "SceneNodeUpdateMessage"
+                and m["name"] == SEGMENTS_NAME
+                and "vertices" in m["updates"]
+            )
+
+    count = asyncio.run(scenario())
+    assert live.viewer is not None
+    stats = live.viewer.stats()
+    print(
+        f"\narm mesh updates received in 1 s: {count}; viewer: {stats['redraw_rate_hz']:.0f} Hz, "
+        f"update {stats['update_ms']['p50']:.2f} ms (p99 {stats['update_ms']['p99']:.2f}), "
+        f"CPU {stats['update_cpu_ms']['p50']:.2f} ms (p99 {stats['update_cpu_ms']['p99']:.2f})"
+    )
+    assert count >= 30
+    assert stats["errors"] == 0
+
+
+def test_checkbox_toggles_the_prismatic_joint_for_everyone(live: LiveSystem) -> None:
+    """The checkbox locks and frees the prismatic joint; other browsers see the box change."""
+
+    async def scenario() -> None:
+        async with BrowserClient(port(live)) as a, BrowserClient(port(live)) as b:
+            uuid = await a.gui_uuid("Prismatic joint")
+            for enabled in (False, True):
+                t = time.monotonic()
+                await a.send(vm.GuiUpdateMessage(uuid, {"value": enabled}))
+                live.wait(
+                    lambda enabled=enabled: (
+                        live.runtime.control is not None
+                        and live.runtime.control.controller.prismatic_enabled is enabled
+                    ),
+                    f"prismatic_enabled to become {enabled}",
+                    3.0,
+                )
+                await b.wait_for(
+                    lambda m, enabled=enabled: (
+                        m["type"] == "GuiUpdateMessage"
+                        and m["uuid"] == uuid
+                        and m["updates"].get("value") is enabled
+                    ),
+                    timeout_s=3.0,
+                    after_s=t,
+                )
+                live.wait(
+                    lambda enabled=enabled: (
+                        (s := live.runtime.snapshot) is not None
+                        and s.state.prismatic_enabled is enabled
+                    ),
+                    "telemetry to show the mode",
+                    3.0,
+                )
+
+    asyncio.run(scenario())
+
+
+def cancel_all(live: LiveSystem) -> None:
+    runner = live.runner
+    assert runner is not None
+    for task in runner.list():
+        if task.status not in FINAL:
+            live.on_loop(lambda task=task: runner.cancel(task.id))
+    live.wait(lambda: all(t.status in FINAL for t in runner.list()), "tasks to stop", 5.0)
+
+
+def test_trajectory_button_runs_the_shape_and_draws_its_reference(live: LiveSystem) -> None:
+    """The helix button submits a helix task; while it runs, the reference path is shown."""
+    runner = live.runner
+    assert runner is not None and live.viewer is not None
+    viewer = live.viewer
+    known = {t.id for t in runner.list()}
+
+    async def scenario() -> None:
+        async with BrowserClient(port(live)) as a:
+            await a.click("Helix")
+            live.wait(lambda: any(t.id not in known for t in runner.list()), "a new task", 3.0)
+
+    try:
+        asyncio.run(scenario())
+        task = next(t for t in runner.list() if t.id not in known)
+        assert task.kind == "trajectory" and task.spec == {"shape": "helix"}
+        live.wait(lambda: viewer.traces.reference.visible, "the reference path", 5.0)
+        assert len(viewer.traces.reference.points) > 10
+    finally:
+        cancel_all(live)
+    live.wait(lambda: not viewer.traces.reference.visible, "the reference path to go", 3.0)
+
+
+def test_pick_place_button_picks_the_object_where_mocap_sees_it(live: LiveSystem) -> None:
+    """Pick-and-place picks the object at its mocap position and places it in a tape roll."""
+    runner = live.runner
+    assert runner is not None
+    known = {t.id for t in runner.list()}
+    objects = {o.name: o for o in live.runtime.scene_objects()}
+
+    async def scenario() -> None:
+        async with BrowserClient(port(live)) as a:
+            await a.click("Pick and place")
+            live.wait(lambda: any(t.id not in known for t in runner.list()), "a new task", 5.0)
+
+    try:
+        asyncio.run(scenario())
+        task = next(t for t in runner.list() if t.id not in known)
+        assert task.kind == "pick_place"
+        assert np.linalg.norm(np.subtract(task.spec["pick_m"], objects["object"].position_m)) < 3e-3
+        rolls = [o for o in objects.values() if o.kind == "container"]
+        assert any(
+            np.linalg.norm(np.subtract(task.spec["place_m"][:2], r.position_m[:2])) < 3e-3
+            for r in rolls
+        )
+    finally:
+        cancel_all(live)
+
+
+def test_estop_button_latches_and_reset_rearms(live: LiveSystem) -> None:
+    """E-STOP latches the safe state at once; Reset re-arms holding the current pose."""
+    control = live.runtime.control
+    assert control is not None
+
+    async def scenario() -> float:
+        async with BrowserClient(port(live)) as a:
+            uuid = await a.gui_uuid("E-STOP")
+            t0 = time.monotonic()
+            await a.send(vm.GuiUpdateMessage(uuid, {"value": True}))
+            live.wait(lambda: control.estop, "the e-stop to latch", 2.0)
+            latency = time.monotonic() - t0
+            live.wait(lambda: live.mode() == "estop", "telemetry mode estop", 2.0)
+            await a.click("Reset")
+            live.wait(lambda: not control.estop, "the reset", 2.0)
+            live.wait(lambda: live.mode() == "holding", "holding again", 2.0)
+            return latency
+
+    latency = asyncio.run(scenario())
+    print(f"\ne-stop click → latched in {latency * 1e3:.1f} ms")
+
+
+def test_port_is_free_after_stop_and_busy_port_moves_on(live: LiveSystem) -> None:
+    """A viewer asked for a busy port takes another (reported by `port`); after `stop()`
+    its port is free again."""
+    busy = port(live)
+    second = Viewer(live.runtime, host="127.0.0.1", port=busy)
+    second.start()
+    try:
+        taken = second.port
+        assert taken != busy
+        assert not port_is_free(taken)
+    finally:
+        second.stop()
+    assert port_is_free(taken)
+    second.stop()  # idempotent

@@ -1,0 +1,142 @@
+"""A live served system for the viewer's tests: a real `Runtime` (and `TaskRunner`) on an
+asyncio loop in a background thread, a real `sopra bridge sim` subprocess over Zenoh on
+loopback, and the `Viewer` on a free port."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Coroutine
+from pathlib import Path
+from typing import Any
+
+from control.description import load_description
+from webapp.runtime import Runtime, ServeSettings
+from webapp.tasks import TaskRunner
+from webapp.viewer.viewer import Viewer
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def port_is_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
+class LiveSystem:
+    """Start with `start()`, always `stop()`; `run(coro)` runs on the runtime's loop."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.robot = f"vw{os.getpid()}{uuid.uuid4().hex[:6]}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.settings = ServeSettings(
+            api_port=free_port(),
+            viser_port=free_port(),
+            zenoh_listen=(self.endpoint,),
+            robot=self.robot,
+            workspace_samples=4000,
+        )
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="test-loop", daemon=True)
+        self.runtime = Runtime(self.settings, load_description())
+        self.runner: TaskRunner | None = None
+        self._runner_task: asyncio.Task[None] | None = None
+        self.bridge: subprocess.Popen[bytes] | None = None
+        self.bridge_log = tmp / "bridge.log"
+        self.viewer: Viewer | None = None
+
+    def run(self, coro: Coroutine[Any, Any, Any], timeout_s: float = 10.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
+
+    def on_loop(self, fn: Callable[[], Any]) -> Any:
+        async def call() -> Any:
+            return fn()
+
+        return self.run(call())
+
+    def start(self) -> None:
+        self.thread.start()
+        self.run(self.runtime.start())
+
+        async def start_runner() -> None:
+            self.runner = TaskRunner(self.runtime)
+            self.runtime.tasks = self.runner
+            self._runner_task = asyncio.create_task(self.runner.run())
+
+        self.run(start_runner())
+        with self.bridge_log.open("wb") as log:
+            self.bridge = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "webapp.cli",
+                    "bridge",
+                    "sim",
+                    "--robot",
+                    self.robot,
+                    "--zenoh-connect",
+                    self.endpoint,
+                ],
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=log,
+            )
+        self.wait(lambda: self.mode() in ("holding", "running"), "the arm to be live", 15.0)
+        self.viewer = Viewer(self.runtime, host="127.0.0.1", port=self.settings.viser_port)
+        self.on_loop(self.viewer.start)  # as `sopra serve` does: from the loop thread
+
+    def mode(self) -> str | None:
+        snap = self.runtime.snapshot
+        return snap.state.mode if snap is not None else None
+
+    def wait(self, pred: Callable[[], bool], what: str, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not pred():
+            if time.monotonic() > deadline:
+                log = self.bridge_log.read_text(errors="replace")[-2000:]
+                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{log}")
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        if self.viewer is not None:
+            self.viewer.stop()
+        if self.bridge is not None and self.bridge.poll() is None:
+            self.bridge.send_signal(signal.SIGTERM)
+            try:
+                self.bridge.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self.bridge.kill()
+                self.bridge.wait(5.0)
+
+        async def shutdown() -> None:
+            if self._runner_task is not None:
+                self._runner_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await self._runner_task
+            await self.runtime.stop()
+
+        if self.thread.is_alive():
+            try:
+                self.run(shutdown(), timeout_s=15.0)
+            finally:
+                self.loop.call_soon_threadsafe(self.loop.stop)
+                self.thread.join(5.0)

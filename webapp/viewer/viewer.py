@@ -1,0 +1,286 @@
+"""The browser view (viser): the arm and its scene, the target gizmo, the panel; one update
+thread that reads `Runtime.snapshot` and redraws.
+
+Threads: viser runs its own thread (websocket server and event loop) plus a callback pool;
+this module adds the update thread (`rate_hz`, redraws whenever a new telemetry snapshot is
+there, i.e. at the telemetry rate) and, at start-up, the workspace thread. None of them
+touches controller state: requests go to the runtime's loop through `Commands`, and what
+is drawn comes from the immutable snapshot, `Runtime.scene_objects()` and the task list.
+Every handle is server-scoped, so all browsers see the same scene; viser relays a drag to
+the other browsers itself. An exception in here is logged and the thread carries on.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import viser
+
+from control.model import Robot
+from hw.messages import TelemetryState
+from webapp.runtime import Runtime, Snapshot
+from webapp.viewer.arm_view import ArmView
+from webapp.viewer.commands import Commands
+from webapp.viewer.objects_view import ObjectsView
+from webapp.viewer.panels import Panels
+from webapp.viewer.pick_plan import ReachChecker, plan_pick_place
+from webapp.viewer.status import status_markdown
+from webapp.viewer.target_gizmo import TargetGizmo
+from webapp.viewer.traces import TraceView, active_trajectory
+from webapp.viewer.workspace_view import WorkspaceView
+
+log = logging.getLogger(__name__)
+LOOK_AT_M = np.array([0.0, 0.0, -0.22])
+CAMERA_DIRECTION = np.array([0.75, -0.6, 0.45])
+CAMERA_DISTANCE_M = 0.65
+PLOT_WINDOW_S = 10.0
+PLOT_SAMPLE_S = 0.04
+SLOW_PERIOD_S = 0.2
+"""Plots, status, objects, trace and checkbox sync are refreshed at 5 Hz."""
+
+
+class Viewer:
+    """The 3D view of one runtime; `start()`, read `port`, `stop()`.
+
+    Args:
+        runtime: The started `Runtime` (its loop must be running).
+        host: Interface viser binds to.
+        port: Port asked for; viser takes the next free one when it is busy (see `port`).
+        rate_hz: Update-thread rate [Hz]; the arm is redrawn at most once per new snapshot.
+    """
+
+    def __init__(
+        self, runtime: Runtime, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 60.0
+    ) -> None:
+        if not 1.0 <= rate_hz <= 240.0:
+            raise ValueError(f"viewer rate must be in [1, 240] Hz, got {rate_hz}")
+        self.runtime = runtime
+        self.host = host
+        self.requested_port = port
+        self.rate_hz = rate_hz
+        self.commands = Commands(runtime)
+        self.server: viser.ViserServer | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_t_ns = 0
+        self._next_slow_s = 0.0
+        self._plot: deque[tuple[float, float, np.ndarray]] = deque()
+        self._reach = ReachChecker(Robot(runtime.description))
+        self._update_s: deque[float] = deque(maxlen=5000)
+        self._update_cpu_s: deque[float] = deque(maxlen=5000)
+        self._redraws: deque[float] = deque(maxlen=5000)
+        self.errors = 0
+        self._last_error_log_s = -1e9
+
+    # --- life cycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start viser, build the scene and the panel, start the update thread."""
+        if self.server is not None:
+            raise RuntimeError("viewer already started")
+        # viser prints a banner even with verbose=False; `sopra serve` prints the URL itself.
+        with contextlib.redirect_stdout(io.StringIO()):
+            server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        self.server = server
+        try:
+            self._build(server)
+        except Exception:
+            server.stop()
+            self.server = None
+            raise
+        self._thread = threading.Thread(target=self._run, name="viewer-update", daemon=True)
+        self._thread.start()
+        self.workspace.start()
+
+    def _build(self, server: viser.ViserServer) -> None:
+        server.gui.configure_theme(control_width="medium", show_share_button=False)
+        server.gui.set_panel_label(f"SoPrA · {self.runtime.settings.robot}")
+        server.scene.set_up_direction("+z")
+        server.scene.configure_environment_map("city", environment_intensity=0.6)
+        camera = server.initial_camera
+        camera.look_at = tuple(LOOK_AT_M)
+        direction = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
+        camera.position = tuple(LOOK_AT_M + CAMERA_DISTANCE_M * direction)
+        camera.up = (0.0, 0.0, 1.0)
+        camera.fov = np.deg2rad(55.0)
+        server.scene.add_frame("/world", axes_length=0.05, axes_radius=0.0015)
+        description = self.runtime.description
+        self.arm = ArmView(server, description)
+        self.objects = ObjectsView(server, self.runtime.scene_catalog)
+        self.traces = TraceView(server)
+        self.gizmo = TargetGizmo(server, self.commands)
+        self.workspace = WorkspaceView(
+            server, description, samples=self.runtime.settings.workspace_samples
+        )
+        self.panels = Panels(
+            server, self.runtime.channel_names, self, workspace_available=self.workspace.available
+        )
+        self.panels.show_workspace_note(self.workspace.note)
+
+    @property
+    def port(self) -> int:
+        """The port viser listens on (may differ from the one asked for)."""
+        if self.server is None:
+            raise RuntimeError("viewer not started")
+        return self.server.get_port()
+
+    def stop(self) -> None:
+        """Stop the update thread and viser; the port is free afterwards. Idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self.server is not None:
+            if hasattr(self, "workspace"):
+                self.workspace.stop()
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.server.stop()
+            self.server = None
+
+    def stats(self) -> dict[str, Any]:
+        """Redraw rate [Hz] over the last 2 s and per-update wall and CPU time [ms]."""
+        now = time.monotonic()
+        recent = [t for t in list(self._redraws) if now - t <= 2.0]
+
+        def pct(values: deque[float]) -> dict[str, float | None]:
+            arr = np.array(list(values)) * 1e3
+            if arr.size == 0:
+                return {"p50": None, "p99": None}
+            return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+        return {
+            "redraws": self.arm.updates if self.server is not None else 0,
+            "redraw_rate_hz": len(recent) / 2.0,
+            "update_ms": pct(self._update_s),
+            "update_cpu_ms": pct(self._update_cpu_s),
+            "errors": self.errors,
+        }
+
+    # --- update thread ----------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_s = time.monotonic()
+        while not self._stop.wait(max(0.0, next_s - time.monotonic())):
+            next_s += period
+            now = time.monotonic()
+            next_s = max(next_s, now - period)  # after a stall: go on, don't burst
+            try:
+                self._tick(now)
+            except Exception:
+                self.errors += 1
+                if now - self._last_error_log_s > 5.0:
+                    self._last_error_log_s = now
+                    log.exception("viewer update failed (%d so far)", self.errors)
+
+    def _tick(self, now: float) -> None:
+        snapshot = self.runtime.snapshot
+        server = self.server
+        if server is None:
+            return
+        if snapshot is None:
+            self.panels.show_status("waiting for telemetry…")
+            return
+        state = snapshot.state
+        if state.t_ns != self._last_t_ns:
+            self._last_t_ns = state.t_ns
+            t0, c0 = time.perf_counter(), time.thread_time()
+            with server.atomic():
+                self.arm.update(state)
+                self.gizmo.update(state)
+            self._update_s.append(time.perf_counter() - t0)
+            self._update_cpu_s.append(time.thread_time() - c0)
+            self._redraws.append(now)
+            self.traces.add_tip(state, now)
+            self._sample_plots(state, now)
+        else:
+            self.gizmo.update(state)
+        if now >= self._next_slow_s:
+            self._next_slow_s = now + SLOW_PERIOD_S
+            self._slow(snapshot, now)
+
+    def _sample_plots(self, state: TelemetryState, now: float) -> None:
+        if self._plot and now - self._plot[-1][0] < PLOT_SAMPLE_S:
+            return
+        n = len(self.runtime.channel_names)
+        pressure = state.measured_pressure_pa
+        if len(pressure) != n:
+            pressure = state.pressure_pa
+        if len(pressure) != n:
+            pressure = [0.0] * n
+        self._plot.append((now, 100.0 * state.tip_error_m, np.asarray(pressure) * 1e-5))
+        while now - self._plot[0][0] > PLOT_WINDOW_S:
+            self._plot.popleft()
+
+    def _slow(self, snapshot: Snapshot, now: float) -> None:
+        state = snapshot.state
+        self.traces.update(active_trajectory(self.runtime, snapshot))
+        self.objects.update(self.runtime.scene_objects())
+        if self.commands.settled("prismatic", state.t_ns):
+            self.panels.sync_prismatic(state.prismatic_enabled)
+        if self._plot:
+            t = np.array([p[0] for p in self._plot]) - now
+            error = np.array([p[1] for p in self._plot])
+            pressure = np.stack([p[2] for p in self._plot])
+            self.panels.show_plots(t, error, pressure)
+        self.panels.show_status(status_markdown(self.runtime, state, self.gizmo.status))
+        self.panels.show_workspace_note(self.workspace.note)
+
+    # --- PanelActions (viser's threads) -----------------------------------------------------
+    def on_estop(self) -> None:
+        self.commands.call("estop", self.runtime.estop)
+
+    def on_reset(self) -> None:
+        self.commands.call("reset", self.runtime.reset)
+
+    def on_prismatic(self, enabled: bool) -> None:
+        self.commands.call("prismatic", self.runtime.set_prismatic, enabled)
+
+    def on_workspace(self, choice: str) -> None:
+        self.workspace.show(choice)
+
+    def on_trajectory(self, shape: str, client: viser.ClientHandle | None) -> None:
+        self._submit("trajectory", {"shape": shape}, f"{shape} queued", client)
+
+    def on_pick_place(self, client: viser.ClientHandle | None) -> None:
+        snapshot = self.runtime.snapshot
+        prismatic = snapshot.state.prismatic_enabled if snapshot else True
+        q_p = float(snapshot.state.q[0]) if snapshot and snapshot.state.q else None
+        inner = {
+            name: float(getattr(obj, "inner_diameter_m", 0.0))
+            for name, obj in self.runtime.scene_catalog.items()
+        }
+        try:
+            plan = plan_pick_place(
+                self.runtime.scene_objects(),
+                inner,
+                lambda p: self._reach(p, prismatic, None if prismatic else q_p),
+            )
+        except ValueError as exc:
+            _notify(client, "Pick and place", str(exc), "red")
+            return
+        spec = {"pick_m": plan.pick_m, "place_m": plan.place_m}
+        self._submit("pick_place", spec, f"placing {plan.what}", client)
+
+    def _submit(
+        self, kind: str, spec: dict[str, Any], what: str, client: viser.ClientHandle | None
+    ) -> None:
+        runner = self.runtime.tasks
+        if runner is None:
+            _notify(client, "Tasks", "no task runner on this server", "red")
+            return
+        if self.commands.call("task", runner.submit, kind, spec):
+            _notify(client, "Task", what, "blue")
+
+
+def _notify(client: viser.ClientHandle | None, title: str, body: str, colour: str) -> None:
+    """A notification for the client that asked (ephemeral; shared state lives in the panel)."""
+    if client is None:
+        return
+    with contextlib.suppress(Exception):  # the client may have gone
+        client.add_notification(title, body, color=colour, auto_close_seconds=4.0)
