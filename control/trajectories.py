@@ -6,8 +6,8 @@ Each path P(u), u ∈ [0, 1], is timed by the minimum-jerk phase u(t) = 10s³ �
 s = t/T, so every trajectory starts and ends at rest: v = P′u̇, a = P″u̇² + P′ü.
 Default geometry (chosen; the paper gives shapes, not sizes): each spans 4.5–5.5 cm of height
 between z = −0.285 m and −0.34 m — below the straight arm's tip at full contraction
-(z = −0.29 m), so the prismatic joint is needed — and stays 2 cm above the default table
-(z = −0.36 m).
+(z = −0.29 m), so the prismatic joint is needed — and stays 3.5 cm above the default table
+(z = −0.375 m).
 """
 
 from __future__ import annotations

@@ -236,7 +236,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from control.description import load_description
     from hw.keys import Keys
     from webapp.runtime import ServeSettings
-    from webapp.serve import serve
+    from webapp.serve import ServeError, serve
 
     description = load_description(args.config)
     zenoh = zenoh_settings(args)
@@ -267,9 +267,34 @@ def cmd_serve(args: argparse.Namespace) -> int:
     )
     try:
         asyncio.run(serve(settings, description, say=lambda m: print(m, flush=True)))
-    except OSError as exc:
+    except ServeError as exc:
         _stderr(f"sopra: error: {exc}")
         return 1
+    return 0
+
+
+def cmd_experiment_payload(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.payload import max_payload
+
+    description = load_description(args.config)
+    _stderr("bisecting the payload (each trial: 3 s simulated)…")
+    result = max_payload(description, progress=_stderr)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        p = result["plant"]
+        print(
+            f"Payload (SIMULATION; plant masses ×{p['mass_scale']:.2f}, PAM curves "
+            f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa)"
+        )
+        limit_bar = result["pam_pressure_limit_pa"] / 1e5
+        print(
+            f"largest payload that still fully contracts the prismatic joint at {limit_bar:.1f} "
+            f"bar: {result['max_payload_kg'] * 1e3:.0f} g (±{result['resolution_kg'] * 1e3:.0f} g;"
+            " paper 200 g, SoPrA alone 75 g)"
+        )
+        print(f"criterion: {result['criterion']}")
     return 0
 
 
@@ -394,6 +419,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--shape", action="append", choices=["helix", "circle", "line"], help="only these shapes"
     )
     p.set_defaults(func=cmd_experiment_tracking)
+
+    p = experiment_sub.add_parser(
+        "payload",
+        help="largest payload with which the prismatic joint still fully contracts",
+        description="Bisects the tip payload in the simulated plant: the largest mass with which "
+        "the PAMs at their pressure limit still pull the stage to the top of its stroke.",
+    )
+    _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="(unused; for `all`)")
+    p.set_defaults(func=cmd_experiment_payload)
     return parser
 
 

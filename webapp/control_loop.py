@@ -135,7 +135,10 @@ class ControlLoop:
     def reference(self, now_ns: int) -> Reference | None:
         if self._trajectory is not None:
             traj, t0 = self._trajectory
-            return traj.sample((now_ns - t0) * 1e-9)
+            t_s = (now_ns - t0) * 1e-9
+            if t_s < traj.duration_s:
+                return traj.sample(t_s)
+            self._trajectory = None  # ended: hold its end point (target_m), mode "holding"
         return None if self.target_m is None else Reference.hold(self.target_m)
 
     def stop(self) -> None:

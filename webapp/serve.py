@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import socket
 import subprocess
 import sys
 from collections.abc import Callable
@@ -20,6 +21,7 @@ from typing import Any
 import uvicorn
 
 from control.description import RobotDescription
+from hw.session import SessionError
 from webapp.runtime import Runtime, ServeSettings
 from webapp.tasks import TaskRunner
 
@@ -58,43 +60,74 @@ def stop_child(proc: subprocess.Popen[bytes] | None) -> None:
         proc.wait(CHILD_STOP_S)
 
 
+class ServeError(RuntimeError):
+    """The server cannot start (a port in use, …); the message says what to do."""
+
+
+def check_port_free(host: str, port: int, flag: str) -> None:
+    """Refuse a busy TCP port before anything starts (one clear message, not a traceback)."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:
+            raise ServeError(
+                f"cannot bind {host}:{port} ({exc.strerror}); is another sopra serve running? "
+                f"Choose another port with {flag}."
+            ) from None
+
+
 async def serve(
     settings: ServeSettings,
     description: RobotDescription,
     say: Callable[[str], None] = print,
 ) -> None:
-    """Run until SIGINT or SIGTERM."""
-    from webapp.api.app import create_app
+    """Run until SIGINT or SIGTERM; raises ServeError when it cannot start."""
+    from webapp.api.app import close_streams, create_app
     from webapp.viewer.viewer import Viewer
 
+    check_port_free(settings.host, settings.api_port, "--api-port")
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     runtime = Runtime(settings, description)
-    await runtime.start()
     runner = TaskRunner(runtime)
     runtime.tasks = runner
-    runner_task = asyncio.create_task(runner.run(), name="task-runner")
-    child = start_sim_bridge(settings) if settings.sim else None
-    viewer = Viewer(runtime, host=settings.host, port=settings.viser_port)
-    viewer.start()
-    app = create_app(runtime, runner)
-    server = _Server(
-        uvicorn.Config(
-            app, host=settings.host, port=settings.api_port, log_level="warning", lifespan="on"
-        )
-    )
-    api_task = asyncio.create_task(server.serve(), name="uvicorn")
+    viewer: Viewer | None = None
+    child: subprocess.Popen[bytes] | None = None
+    runner_task: asyncio.Task[None] | None = None
+    api_task: asyncio.Task[None] | None = None
+    server: _Server | None = None
+    app = None
     try:
+        # Everything slow to set up comes before the control loop starts, so the loop's
+        # commands never pause long enough for the bridge's watchdog to vent.
+        viewer = Viewer(runtime, host=settings.host, port=settings.viser_port)
+        viewer.start()
+        app = create_app(runtime, runner)
+        try:
+            await runtime.start()
+        except SessionError as exc:
+            raise ServeError(
+                f"Zenoh: {exc}. Is another sopra serve running? Choose another endpoint with "
+                "--zenoh-listen."
+            ) from None
+        runner_task = asyncio.create_task(runner.run(), name="task-runner")
+        child = start_sim_bridge(settings) if settings.sim else None
+        server = _Server(
+            uvicorn.Config(
+                app, host=settings.host, port=settings.api_port, log_level="warning", lifespan="on"
+            )
+        )
+        api_task = asyncio.create_task(server.serve(), name="uvicorn")
         while not server.started and not api_task.done():
             await asyncio.sleep(0.05)
         if api_task.done():
-            api_task.result()  # raises the bind error, e.g. port in use
+            raise ServeError(f"the API server did not start on port {settings.api_port}")
         host = "localhost" if settings.host in ("127.0.0.1", "0.0.0.0", "::") else settings.host
-        say(
-            f"sopra serve: robot {settings.robot}, {'simulated plant' if child else 'real bridges'}"
-        )
+        plant = "simulated plant" if child else "real bridges"
+        say(f"sopra serve: robot {settings.robot}, {plant}")
         say(f"  3D view   http://{host}:{viewer.port}/")
         say(f"  API       http://{host}:{settings.api_port}/   (docs: /docs)")
         say(f"  Zenoh     listening on {', '.join(settings.zenoh_listen) or 'nothing'}")
@@ -103,13 +136,18 @@ async def serve(
         await asyncio.wait({stop_wait, api_task}, return_when=asyncio.FIRST_COMPLETED)
         stop_wait.cancel()
     finally:
-        server.should_exit = True
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(api_task, 5.0)
-        runner_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await runner_task
-        viewer.stop()
+        if server is not None and api_task is not None:
+            if app is not None:
+                close_streams(app)  # uvicorn waits for open responses, SSE streams included
+            server.should_exit = True
+            with contextlib.suppress(BaseException):
+                await asyncio.wait_for(api_task, 5.0)
+        if runner_task is not None:
+            runner_task.cancel()
+            with contextlib.suppress(BaseException):
+                await runner_task
+        if viewer is not None:
+            viewer.stop()
         await runtime.stop()
         await loop.run_in_executor(None, stop_child, child)
         for sig in (signal.SIGINT, signal.SIGTERM):

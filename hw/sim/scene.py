@@ -100,10 +100,11 @@ class Scene:
 
 
 def default_scene() -> Scene:
-    """The paper's set-up, scaled to this arm (chosen): the table top lies 7 cm below the
-    straight arm's tip at full contraction and the object's top 4 cm, so picking needs the
-    prismatic joint extended."""
-    table_z = -0.36
+    """The paper's set-up, scaled to this arm (chosen): the table top lies 8.5 cm below the
+    straight arm's tip at full contraction (z = −0.29 m) and the object's top 5.5 cm, so
+    picking needs the prismatic joint extended; the vented arm (stage at the bottom of its
+    stroke, tip at −0.37 m) hangs 5 mm clear of the table."""
+    table_z = -0.375
     return Scene(
         table_z_m=table_z,
         objects=[

@@ -1,0 +1,176 @@
+"""`sopra serve` as a user runs it: a subprocess with its simulated plant, a real browser
+loading the 3D view, and a pick-and-place scripted over REST."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+class Served:
+    def __init__(self, proc: subprocess.Popen[str], api: str, viewer: str, ports: list[int]):
+        self.proc, self.api, self.viewer, self.ports = proc, api, viewer, ports
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
+    data = tmp_path_factory.mktemp("data")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "webapp.cli",
+            "serve",
+            "--robot",
+            "systest",
+            "--api-port",
+            str(api_port),
+            "--viser-port",
+            str(viser_port),
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{zenoh_port}",
+            "--data-dir",
+            str(data),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    api = f"http://127.0.0.1:{api_port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(
+                    f"sopra serve exited: {proc.stdout.read() if proc.stdout else ''}"
+                )
+            try:
+                health = httpx.get(f"{api}/api/health", timeout=2).json()
+                if health.get("mocap_alive") and health.get("mode") in ("holding", "running"):
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise AssertionError("sopra serve did not come up with a live arm in 60 s")
+            time.sleep(0.3)
+        yield Served(proc, api, f"http://127.0.0.1:{viser_port}/", [api_port, viser_port])
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
+)
+def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) -> None:
+    """The 3D view loads in headless Chromium and the screenshot is not blank."""
+    from PIL import Image
+
+    shot = tmp_path / "viewer.png"
+    profile = tempfile.mkdtemp()
+    subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--use-gl=swiftshader",
+            "--enable-unsafe-swiftshader",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            f"--user-data-dir={profile}",
+            "--window-size=1280,800",
+            "--virtual-time-budget=15000",
+            f"--screenshot={shot}",
+            served.viewer,
+        ],
+        capture_output=True,
+        timeout=120,
+        env={**os.environ, "HOME": profile},
+    )
+    assert shot.exists(), "chromium wrote no screenshot"
+    image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+    # Not blank: many distinct colours and real contrast, not one flat background.
+    colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
+    assert colours > 200, f"only {colours} colours: the page looks blank"
+    assert image.std() > 10.0
+
+
+def test_rest_pick_and_place_moves_the_object(served: Served) -> None:
+    """A pick-and-place posted over REST succeeds and the object ends at the place point."""
+    client = httpx.Client(base_url=served.api, timeout=10)
+    objects = {o["name"]: o for o in client.get("/api/scene").json()["objects"]}
+    start = np.array(objects["object"]["position_m"])
+    place = start + np.array([-0.05, 0.04, 0.0])
+    response = client.post(
+        "/api/tasks",
+        json={"kind": "pick_place", "pick_m": start.tolist(), "place_m": place.tolist()},
+    )
+    assert response.status_code == 202, response.text
+    task_id = response.json()["id"]
+    deadline = time.monotonic() + 120
+    status = {}
+    while time.monotonic() < deadline:
+        status = client.get(f"/api/tasks/{task_id}").json()
+        if status["status"] not in ("queued", "running"):
+            break
+        time.sleep(0.5)
+    assert status.get("status") == "succeeded", status
+    time.sleep(0.5)
+    objects = {o["name"]: o for o in client.get("/api/scene").json()["objects"]}
+    end = np.array(objects["object"]["position_m"])
+    assert math.dist(end[:2], place[:2]) < 0.02, f"object at {end}, wanted {place}"
+
+
+def test_sigterm_stops_everything_and_frees_the_ports(served: Served) -> None:
+    """SIGTERM ends the server (and its simulated bridge) within a few seconds; ports free."""
+    served.proc.send_signal(signal.SIGTERM)
+    served.proc.wait(10)
+    assert served.proc.returncode == 0
+    time.sleep(0.5)
+    for port in served.ports:
+        assert _port_free(port), f"port {port} still bound"
+    leftover = subprocess.run(
+        ["pgrep", "-f", "bridge sim --robot systest"], capture_output=True, text=True
+    )
+    assert leftover.stdout.strip() == "", "the simulated bridge child is still running"
