@@ -77,11 +77,12 @@ class Allocator:
             n = self._null[i]
             # Lift until the lowest chamber is at 0 (n > 0, summing to 1).
             lift = max(-r / nk for r, nk in zip(raw, n, strict=True))
-            p_seg = [r + lift * nk for r, nk in zip(raw, n, strict=True)]
+            # max(0, ·): the lifted lowest chamber is 0 only up to rounding.
+            p_seg = [max(0.0, r + lift * nk) for r, nk in zip(raw, n, strict=True)]
             over = max(pk / lk for pk, lk in zip(p_seg, lim, strict=True))
             if over > 1.0:
                 # Scaling keeps the lowest chamber at 0 and the bending direction.
-                p_seg = [pk / over for pk in p_seg]
+                p_seg = [min(pk / over, lk) for pk, lk in zip(p_seg, lim, strict=True)]
                 cut = max(cut, 1.0 - 1.0 / over)
                 saturated = True
             p[3 * i : 3 * i + 3] = p_seg
@@ -89,14 +90,18 @@ class Allocator:
         p_pam = pam_zero_force_pa + tau_p / self.a_pam
         if p_pam >= 0.0:
             if p_pam > self._limits[-1]:
-                cut = max(cut, 1.0 - self._limits[-1] / p_pam)
+                # The cut is a fraction of the force demand τ_p = a_pam (p_M − p₀), not of
+                # the pressure: the PAMs' offset p₀ makes the two differ.
+                unmet_p = self.a_pam * (p_pam - self._limits[-1])
+                cut = max(cut, _fraction(unmet_p, tau_p))
                 p_pam = self._limits[-1]
                 saturated = True
             p[-1] = p_pam
         else:
             p_piston = (tau_p + self.a_pam * pam_zero_force_pa) / self.a_piston
             if p_piston > self._limits[-2]:
-                cut = max(cut, 1.0 - self._limits[-2] / p_piston)
+                unmet_p = self.a_piston * (p_piston - self._limits[-2])
+                cut = max(cut, _fraction(unmet_p, tau_p))
                 p_piston = self._limits[-2]
                 saturated = True
             p[-2] = p_piston
@@ -104,3 +109,11 @@ class Allocator:
         delivered = self.A @ pressure
         delivered[0] -= self.a_pam * pam_zero_force_pa  # minus e, the PAMs' elastic force
         return Allocation(pressure, delivered, tau - delivered, saturated, cut)
+
+
+def _fraction(unmet: float, demand: float) -> float:
+    """|unmet| / |demand| in [0, 1]; 1 when the demand is (near) zero but still cut (the PAMs'
+    offset p₀ alone above their limit) or the delivered force overshoots past zero."""
+    if abs(unmet) >= abs(demand):
+        return 1.0
+    return abs(unmet) / abs(demand)

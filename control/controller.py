@@ -12,6 +12,15 @@ weak pull toward a relaxed posture to the paper's damping −k_d q̇, because th
 cancelled in τ and a real arm softer than its model would otherwise drift in the nullspace.
 With the prismatic joint disabled it is held at its extension by a joint PD and the task
 uses the arm coordinates only.
+
+PAM feedforward: eq. 2's static pressure changes by the gap between the contraction and
+relaxation curves (≈ 26 kPa) across a ±5 mm/s velocity band, a velocity-dependent force of
+≈ 235 N·s/m on a 0.4 kg stage. Feeding it the mocap velocity estimate (≈ 40 ms behind) makes
+the cancellation act like a much heavier stage, and with the integral the stage hunts
+(several mm, tens of kPa, even on an exact plant). So the PAM's actuation mode is tracked
+here: the stage velocity from an observer that predicts with the commanded acceleration
+(no lag for the motion the controller makes) and corrects with the measured extension, and
+the mode following eq. 2's weight of that velocity with the PAM's own lag `pam_mode_time_s`.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.allocation import Allocation, Allocator
+from control.estimator import AlphaBetaFilter
 from control.model import Robot
 
 Array = NDArray[np.float64]
@@ -96,7 +106,20 @@ class Gains:
     stop_margin_m: float = 0.001
     """Within this of an end stop the prismatic joint counts as at the stop [m]."""
     stall_s: float = 1.0
-    """Saturated allocation for this long without getting closer → target unreachable [s]."""
+    """Saturated allocation (or the prismatic joint held at an end stop) for this long
+    without getting closer → target unreachable [s]."""
+    reached_m: float = 0.002
+    """Within this of the target it counts as reached, never as a stall [m]."""
+    stop_stall_m: float = 0.01
+    """Held at an end stop (allocation unsaturated), only this far from the target or farther
+    counts as a stall: closer, the arm may still get there on its own, e.g. by the S-bend a
+    point just above the contracted tip needs (the vertical line's start) [m]."""
+    pam_observer_hz: float = 8.0
+    """Bandwidth of the stage-velocity observer behind the PAM feedforward [Hz]."""
+    pam_mode_time_s: float = 0.05
+    """Lag with which the PAM's actuation mode follows eq. 2's velocity rule [s]."""
+    pam_observer_reset_m: float = 0.005
+    """A measured extension this far from the observer's prediction restarts it [m]."""
 
 
 class Reference(NamedTuple):
@@ -143,6 +166,12 @@ class Controller:
         self._stall_s = 0.0
         self._best_error = math.inf
         self.unreachable = False
+        # PAM actuation-mode tracking: stage extension and velocity, mode weight, and the
+        # prismatic acceleration the last command asked for.
+        self._pam_x: float | None = None
+        self._pam_v = 0.0
+        self._pam_w = 0.0
+        self._pam_a = 0.0
 
     def set_prismatic(self, enabled: bool, q_p_m: float) -> None:
         """Enable the prismatic joint, or lock it at extension `q_p_m` [m]."""
@@ -219,10 +248,42 @@ class Controller:
             null_a = null[1:]
             q_ddot[1:] = Jp @ (bias - J[:, 0] * q_ddot[0]) + null_a - Jp @ (Ja @ null_a)
         tau = B @ q_ddot + K @ q + D @ q_dot + c + grav
-        p0 = robot.pam.zero_force_pressure_pa(float(q[0]), float(q_dot[0]))
+        p0 = self._pam_zero_force_pa(float(q[0]), float(q_dot[0]), dt_s)
         alloc = self.allocator.allocate(tau, p0)
-        self._track_progress(dist, alloc.saturated, dt_s, err_sat)
+        self._pam_a = float(q_ddot[0])
+        if alloc.saturated:  # the stage gets what was delivered, not what was asked
+            self._pam_a -= float(np.linalg.solve(B, alloc.unmet)[0])
+        constrained = alloc.saturated or (stop is not None and dist >= g.stop_stall_m)
+        self._track_progress(dist, alloc.saturated, constrained, dt_s, err_sat)
         return ControlOutput(alloc.pressure_pa, alloc, x, dist, q_ddot, self.unreachable)
+
+    def _pam_zero_force_pa(self, q_p: float, q_p_dot: float, dt_s: float) -> float:
+        """p₀ of eq. 3 with the tracked actuation mode (see the module docstring) [Pa].
+
+        On the first step (or after a jump) the mode is eq. 2's weight of the measured
+        velocity, so p₀ is then exactly `PamModel.zero_force_pressure_pa(q_p, q̇_p)`.
+        """
+        g = self.gains
+        pam = self.robot.pam
+        x_prev = self._pam_x
+        if x_prev is not None:
+            a = self._pam_a
+            x_pred = x_prev + self._pam_v * dt_s + 0.5 * a * dt_s * dt_s
+            v_pred = self._pam_v + a * dt_s
+            r = q_p - x_pred
+        if x_prev is None or abs(r) > g.pam_observer_reset_m:
+            self._pam_x, self._pam_v = q_p, q_p_dot
+            self._pam_w = pam.contraction_weight(q_p_dot)
+        else:
+            gains = AlphaBetaFilter.tuned(g.pam_observer_hz, 1.0 / dt_s)
+            self._pam_x = x_pred + gains.alpha * r
+            self._pam_v = v_pred + gains.beta / dt_s * r
+            target = pam.contraction_weight(self._pam_v)
+            lag = min(1.0, dt_s / g.pam_mode_time_s) if g.pam_mode_time_s > 0 else 1.0
+            self._pam_w += (target - self._pam_w) * lag
+        w = self._pam_w
+        p_s = w * pam.contraction_pa(q_p) + (1.0 - w) * pam.relaxation_pa(q_p)
+        return p_s - pam.weight_pressure_pa
 
     def _prismatic_stop(self, q_p: float, q_p_ddot: float) -> float | None:
         """The end stop the prismatic joint is at and pushed beyond, else None [m]."""
@@ -234,7 +295,9 @@ class Controller:
             return stroke
         return None
 
-    def _track_progress(self, dist: float, saturated: bool, dt_s: float, err: Array) -> None:
+    def _track_progress(
+        self, dist: float, saturated: bool, constrained: bool, dt_s: float, err: Array
+    ) -> None:
         g = self.gains
         if saturated:  # anti-windup: let the integral leak instead of growing
             self._integral *= max(0.0, 1.0 - dt_s / g.integral_leak_s)
@@ -242,11 +305,16 @@ class Controller:
             lim = g.integral_limit_m_s
             new = (self._integral + err * dt_s).tolist()
             self._integral = np.array([min(lim, max(-lim, v)) for v in new])
-        # Stall detection: saturated and no new best distance (by 1 mm) for `stall_s`.
-        if saturated and dist > self._best_error - 0.001:
+        # Stall detection: constrained (allocation saturated, or the prismatic joint held at
+        # an end stop the task pushes beyond), not at the target, and no new best distance
+        # (by 1 mm) for `stall_s`. Unconstrained steps without progress count down rather
+        # than reset, so mocap noise flickering the end-stop test does not hide a stall.
+        if dist <= g.reached_m or dist <= self._best_error - 0.001:
+            self._stall_s = 0.0
+        elif constrained:
             self._stall_s += dt_s
         else:
-            self._stall_s = 0.0
+            self._stall_s = max(0.0, self._stall_s - dt_s)
         self._best_error = min(self._best_error, dist)
         if self._stall_s >= g.stall_s:
             self.unreachable = True

@@ -79,7 +79,10 @@ def solve_reach(
         seeds.append(np.clip(np.asarray(q_start, dtype=float), lo, hi))
     # Starts: each end and the middle of the stroke (unless locked), straight and bent toward
     # the target's side either way (a straight arm is a singular start for lateral targets).
-    side = np.array([target[0], target[1]]) / max(1e-9, float(np.hypot(target[0], target[1])))
+    # A target on the axis has no side: pick +x (any plane will do by symmetry), else every
+    # bent start collapses to the straight arm, where the gradient toward "up" vanishes.
+    radial = float(np.hypot(target[0], target[1]))
+    side = np.array([target[0], target[1]]) / radial if radial > 1e-9 else np.array([1.0, 0.0])
     extensions = (0.5 * stroke, 0.0, stroke) if lock is None else (lock,)
     for bend in (0.0, 0.4, -0.4):
         for q_p in extensions:

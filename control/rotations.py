@@ -55,19 +55,27 @@ def exp_so3(omega: Array) -> Array:
 
 
 def log_so3(R: Array) -> Array:
-    """Rotation vector ω with exp([ω]×) = R, |ω| ≤ π [rad]."""
+    """Rotation vector ω with exp([ω]×) = R, |ω| ≤ π [rad].
+
+    θ = atan2(|v|/2, cos θ) with v the antisymmetric part (2 sin θ · axis) is accurate at
+    every angle; θ = acos(cos θ) with sin θ = sin(acos(·)) is not near π, where a rounding
+    of cos θ moves π − θ, and so sin θ, by a large relative amount. Beyond π/2 the axis is
+    read off the symmetric part, a aᵀ = (S − cos θ I)/(1 − cos θ), which stays well
+    conditioned up to π, with its sign taken from v.
+    """
     m = np.asarray(R, dtype=float)
-    cos_theta = min(1.0, max(-1.0, 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)))
-    theta = math.acos(cos_theta)
+    cos_theta = 0.5 * (m[0, 0] + m[1, 1] + m[2, 2] - 1.0)
     v = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
-    if theta < 1e-6:
-        return 0.5 * v  # sin θ/θ → 1
-    if math.pi - theta < 1e-6:
-        # Near π the antisymmetric part vanishes; read the axis off the symmetric part.
-        axis = np.sqrt(np.maximum((np.diag(m) + 1.0) / 2.0, 0.0))
-        i = int(np.argmax(axis))
-        for j in range(3):
-            if j != i and m[i, j] + m[j, i] < 0:
-                axis[j] = -axis[j]
-        return theta * axis / np.linalg.norm(axis)
-    return theta / (2.0 * math.sin(theta)) * v
+    sin_theta = 0.5 * float(np.linalg.norm(v))
+    theta = math.atan2(sin_theta, cos_theta)
+    if cos_theta >= 0.0:
+        if sin_theta < 1e-6:
+            return 0.5 * (1.0 + theta * theta / 6.0) * v  # θ/(2 sin θ) to O(θ⁴)
+        return theta / (2.0 * sin_theta) * v
+    S = 0.5 * (m + m.T)
+    B = (S - cos_theta * np.eye(3)) / (1.0 - cos_theta)  # a aᵀ
+    i = int(np.argmax(np.diag(B)))
+    axis = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
+    if axis @ v < 0.0:
+        axis = -axis
+    return theta * axis / np.linalg.norm(axis)
