@@ -49,39 +49,58 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-def run_bench(robot: Robot, loop_seconds: float = 10.0, progress: Any = None) -> dict[str, Any]:
-    """All benchmark figures as one JSON-ready dict."""
+PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api")
+"""What `sopra bench --only` can pick."""
+
+
+def run_bench(
+    robot: Robot,
+    loop_seconds: float = 10.0,
+    progress: Any = None,
+    only: tuple[str, ...] = PARTS,
+) -> dict[str, Any]:
+    """The benchmark figures of the parts in `only`, as one JSON-ready dict."""
     from webapp.bench_loop import bench_control_step, bench_loop
 
     say = progress or (lambda _msg: None)
-    say("model update (5000 calls)…")
-    model_update = bench_model_update(robot)
-    say("vectorized forward kinematics (5 × 100000 configurations)…")
-    fk = bench_fk_batch(robot)
-    say("simulated plant at 1 kHz (2 simulated seconds)…")
-    plant = bench_plant(robot)
-    say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
-    from webapp.bench_zenoh import bench_zenoh_roundtrip
-
-    roundtrip = bench_zenoh_roundtrip(1000, robot.n_channels)
-    say("control step: estimate + model + control + allocation (3000 frames)…")
-    control_step = bench_control_step(robot)
-    say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
-    loop = bench_loop(robot, 500.0, loop_seconds)
-    say(f"control loop at 1 kHz for {loop_seconds / 2:g} s…")
-    loop_1k = bench_loop(robot, 1000.0, loop_seconds / 2)
-    return {
+    out: dict[str, Any] = {
         "robot": robot.description.name,
         "nq": robot.nq,
         "chain_joints": robot.model.nq,
-        "model_update_us": model_update,
-        "fk_batch_per_s": fk,
-        "plant_realtime_factor": plant,
-        "zenoh_roundtrip_us": roundtrip,
-        "control_step_us": control_step,
-        "loop": loop,
-        "loop_1khz": loop_1k,
     }
+    if "model" in only:
+        say("model update (5000 calls)…")
+        out["model_update_us"] = bench_model_update(robot)
+    if "fk" in only:
+        say("vectorized forward kinematics (5 × 100000 configurations)…")
+        out["fk_batch_per_s"] = bench_fk_batch(robot)
+    if "plant" in only:
+        say("simulated plant at 1 kHz (2 simulated seconds)…")
+        out["plant_realtime_factor"] = bench_plant(robot)
+    if "zenoh" in only:
+        say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
+        from webapp.bench_zenoh import bench_zenoh_roundtrip
+
+        out["zenoh_roundtrip_us"] = bench_zenoh_roundtrip(1000, robot.n_channels)
+    if "control" in only:
+        say("control step: estimate + model + control + allocation (3000 frames)…")
+        out["control_step_us"] = bench_control_step(robot)
+    if "loop" in only:
+        say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
+        out["loop"] = bench_loop(robot, 500.0, loop_seconds)
+        say(f"control loop at 1 kHz for {loop_seconds / 2:g} s…")
+        out["loop_1khz"] = bench_loop(robot, 1000.0, loop_seconds / 2)
+    if "api" in only:
+        from webapp.bench_api import bench_api_state
+
+        say(
+            f"GET /api/state against sopra serve with 4 viewer clients: {loop_seconds:g} s "
+            f"without, then {loop_seconds:g} s with load (start-up and workspace first)…"
+        )
+        api = bench_api_state(loop_seconds)
+        out["api_state_rps"] = api["rps"]
+        out["api_state"] = api
+    return out
 
 
 def bench_plant(robot: Robot, sim_seconds: float = 2.0) -> float:

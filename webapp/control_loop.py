@@ -14,6 +14,7 @@ Safety here is the minimum the loop itself needs: with no estimate, or mocap old
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -105,21 +106,27 @@ class ControlLoop:
         self._last_seq_used = -1
         self._frame_arrival_ns = 0
         self._stop = asyncio.Event()
+        self._run_loop: asyncio.AbstractEventLoop | None = None
+        self.lock = threading.RLock()
+        """Held by each step and each command: `sopra serve` runs the loop on its own thread,
+        and commands arrive from the API's thread."""
         self.on_telemetry: Callable[[TelemetryState], None] | None = None
         """Called on the loop thread with each telemetry state published."""
 
     # --- commands (call on the loop thread) ------------------------------------------------
     def set_target(self, position_m: Array) -> None:
         """Hold the tip at a point (replaces any trajectory)."""
-        self.target_m = np.asarray(position_m, dtype=float).copy()
-        self._trajectory = None
-        self.controller.reset()
+        with self.lock:
+            self.target_m = np.asarray(position_m, dtype=float).copy()
+            self._trajectory = None
+            self.controller.reset()
 
     def play(self, trajectory: Trajectory) -> None:
         """Follow a trajectory from now; afterwards hold its end point."""
-        self._trajectory = (trajectory, self.clock_ns())
-        self.target_m = trajectory.sample(trajectory.duration_s).position_m
-        self.controller.reset()
+        with self.lock:
+            self._trajectory = (trajectory, self.clock_ns())
+            self.target_m = trajectory.sample(trajectory.duration_s).position_m
+            self.controller.reset()
 
     @property
     def active_trajectory(self) -> Trajectory | None:
@@ -142,11 +149,17 @@ class ControlLoop:
         return None if self.target_m is None else Reference.hold(self.target_m)
 
     def stop(self) -> None:
-        self._stop.set()
+        """End `run()` after its current tick; safe to call from any thread."""
+        loop = self._run_loop
+        if loop is not None and loop.is_running():
+            loop.call_soon_threadsafe(self._stop.set)
+        else:
+            self._stop.set()
 
     # --- the loop ----------------------------------------------------------------------------
     async def run(self) -> None:
         """Tick at `rate_hz` until `stop()`."""
+        self._run_loop = asyncio.get_running_loop()
         period = self.period_ns
         next_tick = self.clock_ns()
         while not self._stop.is_set():
@@ -161,7 +174,8 @@ class ControlLoop:
                 time.sleep(remaining)  # < SPIN_S; blocks the loop for that long at most
             start = self.clock_ns()
             self.stats.lateness_us.append((start - next_tick) / 1e3)
-            self.step(start)
+            with self.lock:
+                self.step(start)
             end = self.clock_ns()
             self.stats.compute_us.append((end - start) / 1e3)
             self.stats.steps += 1
@@ -230,7 +244,8 @@ class ControlLoop:
 
     def publish_now(self) -> None:
         """Run a step at once (e.g. to send the safe state right after an e-stop)."""
-        self.step(self.clock_ns())
+        with self.lock:
+            self.step(self.clock_ns())
 
     def telemetry(self, now_ns: int) -> TelemetryState:
         """The current state as the wire and the API show it."""

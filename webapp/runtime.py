@@ -1,11 +1,14 @@
 """The served system's state and its one entry point: `Runtime`, living on the asyncio loop.
 
 It owns the Zenoh link, the control loop, the task runner and the telemetry fan-out for
-streams (SSE). REST handlers run on the same loop and call its methods directly; the viewer's
-thread hands requests over with `call` (loop.call_soon_threadsafe) and reads only
-`snapshot`, an immutable view replaced on every telemetry tick. Planning work that may take
-tens of milliseconds (reachability, workspace) runs on a separate `Robot` in a worker thread
-so it never shares Pinocchio data with the control loop.
+streams (SSE). Threads: the control loop and the Zenoh link run on their own thread with
+their own asyncio loop (`control`), so no web handler can delay a tick: REST handlers and
+the task runner live on the main loop and call this object's methods there, which change the
+controller only under `ControlLoop.lock` (held by each step, ~0.3 ms). The viewer's thread
+hands requests over with `call` (to the main loop) and reads only `snapshot`, an immutable
+view replaced on every telemetry tick. Planning work that may take tens of milliseconds
+(reachability, workspace) runs on a separate `Robot` in a worker thread so it never shares
+Pinocchio data with the control loop.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -96,10 +100,13 @@ class Runtime:
         self.events: deque[TelemetryEvent] = deque(maxlen=200)
         self._streams: set[asyncio.Queue[TelemetryState]] = set()
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="planner")
-        self._tasks: list[asyncio.Task[Any]] = []
+        self._main_thread: threading.Thread | None = None
+        self._control_thread: threading.Thread | None = None
         self.snapshot: Snapshot | None = None
         self.scene_catalog = {o.name: o for o in default_scene().objects}
         self.started_ns = time.time_ns()
+        self.changed_ns = 0
+        """Wall time of the last event (every command makes one) [ns]."""
         self.tasks: Any = None
         """The `TaskRunner` (set by the composition root)."""
         self.on_change: list[Callable[[str], None]] = []
@@ -107,41 +114,55 @@ class Runtime:
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:
+        """Start the control thread (Zenoh link + control loop); raises SessionError."""
         self.loop = asyncio.get_running_loop()
+        self._main_thread = threading.current_thread()
         # Planning threads hold the GIL for at most this long at a time, so the control loop
         # waits well under a period for it (the default is 5 ms).
-        sys.setswitchinterval(0.0005)
-        zenoh = ZenohSettings(
-            listen=self.settings.zenoh_listen, connect=self.settings.zenoh_connect
+        sys.setswitchinterval(0.0001)
+        ready: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self._control_thread = threading.Thread(
+            target=lambda: asyncio.run(self._control_main(ready)), name="control", daemon=True
         )
-        self.link = Link(
-            zenoh,
-            self.keys,
-            self.description.n_channels,
-            self.loop,
-            on_alive=lambda name, alive: self.event(
-                "link", f"{name} bridge {'appeared' if alive else 'lost'}"
-            ),
-        )
-        self.link.start()
-        controller = Controller(self.robot)
-        self.control = ControlLoop(
-            controller, Estimator(self.description), self.link, rate_hz=self.settings.rate_hz
-        )
-        self.control.on_telemetry = self._on_telemetry
-        self._tasks.append(asyncio.create_task(self.control.run(), name="control-loop"))
+        self._control_thread.start()
+        await asyncio.wrap_future(ready)
         self.event("mode", "server started")
+
+    async def _control_main(self, ready: concurrent.futures.Future[None]) -> None:
+        """The control thread: link and loop on this thread's own asyncio loop."""
+        try:
+            zenoh = ZenohSettings(
+                listen=self.settings.zenoh_listen, connect=self.settings.zenoh_connect
+            )
+            self.link = Link(
+                zenoh,
+                self.keys,
+                self.description.n_channels,
+                asyncio.get_running_loop(),
+                on_alive=lambda name, alive: self.event(
+                    "link", f"{name} bridge {'appeared' if alive else 'lost'}"
+                ),
+            )
+            self.link.start()
+            controller = Controller(self.robot)
+            self.control = ControlLoop(
+                controller, Estimator(self.description), self.link, rate_hz=self.settings.rate_hz
+            )
+            self.control.on_telemetry = self._on_telemetry
+        except BaseException as exc:
+            ready.set_exception(exc)
+            return
+        ready.set_result(None)
+        try:
+            await self.control.run()
+        finally:
+            self.link.close()
 
     async def stop(self) -> None:
         if self.control is not None:
             self.control.stop()
-        for task in self._tasks:
-            try:
-                await asyncio.wait_for(task, 2.0)
-            except (TimeoutError, asyncio.CancelledError):
-                task.cancel()
-        if self.link is not None:
-            self.link.close()
+        if self._control_thread is not None:
+            await asyncio.to_thread(self._control_thread.join, 3.0)
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     # --- calls from other threads -------------------------------------------------------------
@@ -164,8 +185,14 @@ class Runtime:
 
     # --- telemetry and events --------------------------------------------------------------
     def _on_telemetry(self, state: TelemetryState) -> None:
+        """On the control thread: a new snapshot, and the streams fed on the main loop."""
         frame = self.link.latest_mocap[0] if self.link and self.link.latest_mocap else None
         self.snapshot = Snapshot(state, frame)
+        if self._streams and self.loop is not None:
+            with contextlib.suppress(RuntimeError):  # the main loop is closing
+                self.loop.call_soon_threadsafe(self._fan_out, state)
+
+    def _fan_out(self, state: TelemetryState) -> None:
         for queue in list(self._streams):
             if queue.full():
                 queue.get_nowait()  # slow reader: drop its oldest, never block the loop
@@ -180,8 +207,13 @@ class Runtime:
         self._streams.discard(queue)
 
     def event(self, kind: str, detail: str, **data: Any) -> None:
-        """Record and publish a `telemetry/events` message."""
+        """Record and publish a `telemetry/events` message (on the main loop's thread)."""
+        if self.loop is not None and threading.current_thread() is not self._main_thread:
+            with contextlib.suppress(RuntimeError):  # the main loop is closing
+                self.loop.call_soon_threadsafe(lambda: self.event(kind, detail, **data))
+            return
         ev = TelemetryEvent(t_ns=time.time_ns(), kind=kind, detail=detail, data=data)
+        self.changed_ns = ev.t_ns
         self.events.append(ev)
         if self.link is not None and self.link.is_open:
             with contextlib.suppress(Exception):  # events must not fail their caller
@@ -192,7 +224,8 @@ class Runtime:
     # --- state ---------------------------------------------------------------------------
     def state(self) -> TelemetryState:
         assert self.control is not None
-        return self.control.telemetry(time.monotonic_ns())
+        with self.control.lock:
+            return self.control.telemetry(time.monotonic_ns())
 
     def scene_objects(self) -> list[SceneObjectInfo]:
         """Scene objects at their newest mocap poses (kinds and sizes from the catalog)."""
@@ -249,13 +282,14 @@ class Runtime:
 
     def set_prismatic(self, enabled: bool) -> None:
         control = self._require_control()
-        est = control.estimator.estimate
-        q_p = float(est.q[0]) if est is not None else 0.0
-        if enabled == control.controller.prismatic_enabled:
-            return
-        control.controller.set_prismatic(enabled, q_p)
-        if est is not None and control.target_m is not None and not enabled:
-            control.set_target(est.p_world_tip)  # don't chase a target the lock forbids
+        with control.lock:
+            est = control.estimator.estimate
+            q_p = float(est.q[0]) if est is not None else 0.0
+            if enabled == control.controller.prismatic_enabled:
+                return
+            control.controller.set_prismatic(enabled, q_p)
+            if est is not None and control.target_m is not None and not enabled:
+                control.set_target(est.p_world_tip)  # don't chase a target the lock forbids
         self.event(
             "mode",
             "prismatic joint enabled"
@@ -265,25 +299,29 @@ class Runtime:
 
     def set_gripper(self, closed: bool) -> None:
         control = self._require_control()
-        if control.gripper_closed != closed:
-            control.gripper_closed = closed
+        with control.lock:
+            changed, control.gripper_closed = control.gripper_closed != closed, closed
+        if changed:
             self.event("gripper", "gripper closed" if closed else "gripper opened")
 
     def estop(self) -> None:
         """Latch the safe state at once (all channels vented until `reset`)."""
         control = self._require_control()
-        if not control.estop:
-            control.estop = True
-            control.publish_now()
+        with control.lock:
+            latched, control.estop = not control.estop, True
+            if latched:
+                control.publish_now()
+        if latched:
             self.event("fault", "e-stop latched: all channels vented")
 
     def reset(self) -> bool:
         """Re-arm from the measured state: hold the current tip (no jump to an old target)."""
         control = self._require_control()
-        est = control.estimator.estimate
-        if est is None:
-            return False
-        control.set_target(est.p_world_tip)
-        control.estop = False
+        with control.lock:
+            est = control.estimator.estimate
+            if est is None:
+                return False
+            control.set_target(est.p_world_tip)
+            control.estop = False
         self.event("mode", "re-armed: holding the current pose")
         return True

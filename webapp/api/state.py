@@ -6,7 +6,8 @@ import asyncio
 import time
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Request
+import msgspec
+from fastapi import APIRouter, Depends, Request, Response
 
 from webapp.api.deps import ControlDep, RuntimeDep
 from webapp.api.schemas import StatePublic
@@ -79,11 +80,24 @@ async def state(
     runtime: RuntimeDep,
     control: ControlDep,
     loop_summary: Annotated[LoopSummaryCache, Depends(get_loop_summary)],
-) -> dict[str, Any]:
+) -> Response:
     """Configuration, tip and target [m], pressures [Pa], mode, faults, ages [s], and `loop`:
     the control loop's steps, misses and timing percentiles [µs] (at most 0.5 s old)."""
     loop = await loop_summary.get(control)
-    current = runtime.state()
-    out = {name: getattr(current, name) for name in current.__struct_fields__}
-    out["loop"] = loop
-    return out
+    # The newest telemetry/state (≤ 20 ms old) unless a command came after it: then a fresh
+    # one, so a client sees its own change. Sharing it keeps the control loop's lock and the
+    # CPU free for the loop while monitors poll.
+    snap = runtime.snapshot
+    current = snap.state if snap and snap.state.t_ns > runtime.changed_ns else runtime.state()
+    cache = _encoded
+    if cache[0] is not current or cache[1] is not loop:
+        out = msgspec.structs.asdict(current)
+        out["loop"] = loop
+        # Encoded here, not by FastAPI: validating the StatePublic it documents would double
+        # this endpoint's cost (the fields are the same struct's).
+        cache[:] = [current, loop, msgspec.json.encode(out)]
+    return Response(cache[2], media_type="application/json")
+
+
+_encoded: list[Any] = [None, None, b""]
+"""(state, loop summary, their JSON) of the last answer."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import httpx
 from sopra_api_harness import LiveServer, wait_for
 
@@ -49,3 +51,22 @@ def test_reset_without_estimate_is_409(live: LiveServer, arm: httpx.Client) -> N
         "detail": "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
         "running? see GET /api/health)"
     }
+
+
+def test_a_stalled_api_loop_does_not_stall_the_control_loop(live: LiveServer) -> None:
+    """The control loop runs on its own thread: while the API's loop is blocked for 300 ms
+    (a handler gone wrong), ticks go on and the bridge keeps getting commands."""
+    control = live.runtime.control if live.runtime else None
+    assert control is not None
+    steps, misses = control.stats.steps, control.stats.misses
+    seq = control.seq
+
+    async def blocking_handler() -> None:
+        time.sleep(0.3)  # blocks the API's event loop, as a buggy handler would
+
+    live.run(blocking_handler())
+    ticks = control.stats.steps - steps
+    assert ticks >= 0.3 * control.rate_hz * 0.8, f"only {ticks} ticks in 300 ms"
+    assert control.seq - seq >= ticks - 1
+    assert control.stats.misses - misses <= 2
+    assert control.mode == "holding"

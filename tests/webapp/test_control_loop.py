@@ -1,0 +1,329 @@
+"""The control loop (webapp/control_loop.py) on asyncio against a real Zenoh `Link` on loopback
+(peer, multicast scouting off) and a real `sopra bridge sim` subprocess: the command stream,
+the loop's timing statistics, its modes, and what it does when the bridge dies.
+
+The test's process is the server (its Link listens on a free port; the bridge connects). A
+third Zenoh session, the observer, connects to the server's endpoint and subscribes to
+valves/cmd: a session connected directly to the publisher receives its samples. Figures
+are printed (`pytest -s`)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import AsyncIterator, Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from control.controller import Controller
+from control.description import RobotDescription, load_description
+from control.estimator import Estimator
+from control.model import Robot
+from hw.keys import Keys
+from hw.link import Link
+from hw.messages import ValveCommand, decode_valve_command
+from hw.session import ZenohSettings, open_session
+from webapp.control_loop import ControlLoop
+
+REPO = Path(__file__).resolve().parents[2]
+BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
+KEYS = Keys()
+N = 8
+RATE_HZ = 200.0
+PERIOD_S = 1.0 / RATE_HZ
+
+
+# --- fixtures (as in tests/hw/sim/conftest.py) ------------------------------------------------
+
+
+class BridgeProcess:
+    """One `sopra bridge sim` child with its stderr in a file; `stop()` always ends it."""
+
+    def __init__(self, args: list[str], stderr_path: Path) -> None:
+        self.stderr_path = stderr_path
+        with stderr_path.open("wb") as stderr:
+            self.proc = subprocess.Popen(
+                [*BRIDGE_SIM, *args],
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=stderr,
+            )
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors="replace")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.send_signal(signal.SIGTERM)
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A loopback TCP endpoint on a port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture
+def spawn_bridge(tmp_path: Path) -> Iterator[Callable[..., BridgeProcess]]:
+    """Start `sopra bridge sim ARGS…`; every bridge started is stopped after the test."""
+    procs: list[BridgeProcess] = []
+
+    def spawn(*args: str) -> BridgeProcess:
+        procs.append(BridgeProcess(list(args), tmp_path / f"bridge{len(procs)}.stderr"))
+        return procs[-1]
+
+    try:
+        yield spawn
+    finally:
+        for proc in reversed(procs):
+            proc.stop()
+
+
+@pytest.fixture(scope="module")
+def description() -> RobotDescription:
+    return load_description()
+
+
+# --- the harness --------------------------------------------------------------------------------
+
+
+class Observer:
+    """A bare Zenoh session connected to the server, recording every valves/cmd it sees."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.commands: list[tuple[ValveCommand, int]] = []
+        self._lock = threading.Lock()
+        self.session = open_session(ZenohSettings(connect=(endpoint,)))
+        self.sub = self.session.declare_subscriber(KEYS.valves_cmd, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        cmd = decode_valve_command(sample.payload.to_bytes(), N)
+        with self._lock:
+            self.commands.append((cmd, time.monotonic_ns()))
+
+    def snapshot(self) -> list[tuple[ValveCommand, int]]:
+        with self._lock:
+            return list(self.commands)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self.session.close()
+
+
+@dataclass
+class Step:
+    t_ns: int
+    mode: str
+    seq: int
+    faults: list[str]
+
+
+class RecordingLoop(ControlLoop):
+    """The real loop; each step's start time, resulting mode and seq are kept for the test.
+
+    `slow_at_step`: that step (by count) sleeps 3 periods after its work, once."""
+
+    steps_seen: list[Step]
+    slow_at_step: int | None = None
+    misses_before_slow: int | None = None
+
+    misses_after_slow: int | None = None
+
+    def step(self, now_ns: int) -> None:
+        if self.misses_before_slow is not None and self.misses_after_slow is None:
+            self.misses_after_slow = self.stats.misses  # the slow step's misses, booked
+        super().step(now_ns)
+        self.steps_seen.append(Step(now_ns, self.mode, self.seq, list(self.faults)))
+        if self.slow_at_step is not None and self.stats.steps == self.slow_at_step:
+            self.misses_before_slow = self.stats.misses
+            time.sleep(3 * self.period_ns * 1e-9)
+
+
+@dataclass
+class Harness:
+    link: Link
+    loop: RecordingLoop
+    observer: Observer
+    bridges: list[BridgeProcess] = field(default_factory=list)
+
+    def modes(self) -> list[str]:
+        """Distinct consecutive modes the loop went through."""
+        return [m for m, _ in itertools.groupby(s.mode for s in self.loop.steps_seen)]
+
+
+async def wait_until(pred: Callable[[], bool], what: str, timeout_s: float) -> float:
+    """Poll `pred` every 2 ms; return time.monotonic() when it first held."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.002)
+    return time.monotonic()
+
+
+@contextlib.asynccontextmanager
+async def running_loop(
+    endpoint: str, description: RobotDescription, slow_at_step: int | None = None
+) -> AsyncIterator[Harness]:
+    """Server Link listening on `endpoint`, observer connected to it, the loop running."""
+    link = Link(ZenohSettings(listen=(endpoint,)), KEYS, N, asyncio.get_running_loop())
+    link.start()
+    observer = Observer(endpoint)
+    robot = Robot(description)
+    loop = RecordingLoop(
+        Controller(robot), Estimator(description, rate_hz=RATE_HZ), link, rate_hz=RATE_HZ
+    )
+    loop.steps_seen = []
+    loop.slow_at_step = slow_at_step
+    task = asyncio.create_task(loop.run())
+    try:
+        yield Harness(link, loop, observer)
+    finally:
+        loop.stop()
+        await asyncio.wait_for(task, 2.0)
+        observer.close()
+        link.close()
+
+
+async def start_bridge(h: Harness, spawn: Callable[..., BridgeProcess], endpoint: str) -> None:
+    proc = spawn("--zenoh-connect", endpoint)
+    h.bridges.append(proc)
+    try:
+        await wait_until(lambda: h.loop.mode == "holding", "the loop to hold", 15.0)
+    except AssertionError:
+        raise AssertionError(f"loop never held; bridge stderr:\n{proc.stderr()}") from None
+
+
+# --- tests -------------------------------------------------------------------------------
+
+
+def test_commands_have_consecutive_seq_and_stats_are_real(
+    endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
+) -> None:
+    """At 200 Hz for 2 s: valves/cmd arrive with seq +1 each, steps = rate × time (±10 %),
+    compute time p50 > 0; the loop is 'safe' (vented) before frames, then 'holding'."""
+
+    async def main() -> None:
+        async with running_loop(endpoint, description) as h:
+            await wait_until(lambda: h.observer.snapshot(), "the first command", 5.0)
+            await start_bridge(h, spawn_bridge, endpoint)
+            await asyncio.sleep(0.2)
+            n0, steps0, t0 = len(h.observer.snapshot()), h.loop.stats.steps, time.monotonic()
+            await asyncio.sleep(2.0)
+            steps1, t1 = h.loop.stats.steps, time.monotonic()
+            received = h.observer.snapshot()
+            summary = h.loop.stats.summary()
+            modes = h.modes()
+            safe_cmds = [s for s in h.loop.steps_seen if s.mode == "safe"]
+
+        rate = (steps1 - steps0) / (t1 - t0)
+        window = received[n0:]
+        seqs = [c.seq for c, _ in received]
+        gaps = [b - a for a, b in itertools.pairwise(seqs)]
+        print(
+            f"\nloop {rate:.1f} Hz ({steps1 - steps0} steps in {t1 - t0:.2f} s), observer "
+            f"{len(window)} commands; misses {summary['misses']} of {summary['steps']}; "
+            f"compute p50 {summary['compute_us']['p50']:.0f} µs p99 "
+            f"{summary['compute_us']['p99']:.0f} µs; lateness p99 "
+            f"{summary['lateness_us']['p99']:.0f} µs; mocap→command p50 "
+            f"{summary['mocap_to_command_us']['p50']:.0f} µs"
+        )
+        assert abs(rate / RATE_HZ - 1.0) <= 0.10
+        assert set(gaps) == {1}, f"seq gaps {sorted(set(gaps))}"
+        # Every executed step published one command; skipped ticks count as misses instead.
+        assert len(window) >= (steps1 - steps0) - summary["misses"] - 2
+        assert summary["compute_us"]["p50"] > 0
+        assert summary["mocap_to_command_us"]["p50"] > 0
+        assert modes == ["safe", "holding"], modes
+        assert safe_cmds and all(s.faults == ["no mocap estimate"] for s in safe_cmds)
+        first_safe_seqs = {s.seq for s in safe_cmds}
+        vented = [c for c, _ in received if c.seq in first_safe_seqs]
+        assert vented and all(p == 0.0 for c in vented for p in c.pressure_pa)
+        holding = [c for c, _ in window]
+        assert all(c.pressure_pa[7] > 0.0 for c in holding)  # the PAMs carry the arm
+
+    asyncio.run(main())
+
+
+def test_a_slow_step_is_counted_in_misses(endpoint: str, description: RobotDescription) -> None:
+    """A step that overruns by 3 periods adds 3 misses (itself and the 2 ticks it skipped;
+    up to 5 if the sleep overshoots on a loaded machine); skipped ticks count as steps, so
+    steps stay ≈ rate × time while the loop does not run them late to catch up."""
+
+    async def main() -> None:
+        async with running_loop(endpoint, description, slow_at_step=50) as h:
+            t0 = time.monotonic()
+            await wait_until(lambda: h.loop.stats.steps >= 200, "200 steps", 5.0)
+            misses_after = h.loop.misses_after_slow
+            elapsed = time.monotonic() - t0
+            stats = h.loop.stats
+            executed = len(h.loop.steps_seen)
+            before = h.loop.misses_before_slow
+
+        assert before is not None and misses_after is not None, "the slow step never ran"
+        print(
+            f"\nslow step: misses {before} → {misses_after}; total {stats.misses} in "
+            f"{stats.steps} steps ({executed} executed) over {elapsed:.2f} s"
+        )
+        assert 3 <= misses_after - before <= 5
+        assert stats.summary()["deadline_miss_fraction"] > 0
+        assert abs(stats.steps / (elapsed * RATE_HZ) - 1.0) <= 0.10
+        assert executed <= stats.steps - 2
+
+    asyncio.run(main())
+
+
+def test_killed_bridge_makes_the_loop_safe_and_vent(
+    endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
+) -> None:
+    """SIGKILL the bridge: within 0.6 s mocap is stale, the loop's mode is 'safe' with a
+    'mocap stale' fault, and every command from then on has all pressures at 0 Pa."""
+
+    async def main() -> None:
+        async with running_loop(endpoint, description) as h:
+            await start_bridge(h, spawn_bridge, endpoint)
+            await asyncio.sleep(0.3)
+            assert any(p > 0 for p in h.loop.last_command.pressure_pa)
+            t_kill_ns = time.monotonic_ns()
+            os.kill(h.bridges[0].proc.pid, signal.SIGKILL)
+            await wait_until(lambda: h.loop.mode == "safe", "safe mode", 3.0)
+            await asyncio.sleep(0.2)
+            steps = list(h.loop.steps_seen)
+            received = h.observer.snapshot()
+            last = h.loop.last_command
+            age = h.link.mocap_age_s()
+
+        first_safe = next(s for s in steps if s.t_ns > t_kill_ns and s.mode == "safe")
+        delay_s = (first_safe.t_ns - t_kill_ns) * 1e-9
+        print(f"\nsafe {delay_s * 1e3:.0f} ms after SIGKILL; fault {first_safe.faults}")
+        assert 0.4 <= delay_s <= 0.6
+        assert first_safe.faults and first_safe.faults[0].startswith("mocap stale")
+        later = [s for s in steps if s.t_ns >= first_safe.t_ns]
+        assert all(s.mode == "safe" for s in later)
+        safe_seqs = {s.seq for s in later}
+        vented = [c for c, _ in received if c.seq in safe_seqs]
+        assert len(vented) >= 0.8 * len(safe_seqs)  # the observer saw them
+        assert all(p == 0.0 for c in vented for p in c.pressure_pa)
+        assert all(p == 0.0 for p in last.pressure_pa)
+        assert age is not None and age > 0.5
+
+    asyncio.run(main())
