@@ -174,3 +174,33 @@ def test_sigterm_stops_everything_and_frees_the_ports(served: Served) -> None:
         ["pgrep", "-f", "bridge sim --robot systest"], capture_output=True, text=True
     )
     assert leftover.stdout.strip() == "", "the simulated bridge child is still running"
+
+
+def test_busy_api_port_is_one_clear_error() -> None:
+    """A port already in use: exit 1 with one line that names it and the flag to change."""
+    with socket.socket() as blocker:
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        busy = blocker.getsockname()[1]
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "webapp.cli",
+                "serve",
+                "--api-port",
+                str(busy),
+                "--viser-port",
+                str(_free_port()),
+                "--zenoh-listen",
+                f"tcp/127.0.0.1:{_free_port()}",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert f"127.0.0.1:{busy}" in lines[0] and "--api-port" in lines[0]
