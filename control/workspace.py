@@ -33,6 +33,8 @@ made manifold, then Taubin-smoothed, so it is watertight and hollows stay hollow
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import numpy as np
@@ -41,7 +43,6 @@ from numpy.typing import NDArray
 
 from control.description import SegmentDescription
 from control.model import Robot
-from control.pcc import pcc_transforms
 
 Array = NDArray[np.float64]
 
@@ -55,80 +56,161 @@ _LIMIT_MARGIN = 1e-7
 
 
 # --- statics, vectorized -------------------------------------------------------------------
+# Rotations and vectors are tuples of (N,) component arrays (structure of arrays): numpy's
+# batched 3×3 products are several times slower than the same products written out, and
+# only the world z row of each frame is ever needed.
+
+Vec = tuple[Array | float, Array | float, Array | float]
+Rot = tuple[Array, ...]
+"""Row-major components (r00, r01, r02, r10, …, r22), each (N,)."""
 
 
-def _segment_frames(seg: SegmentDescription, theta_x: Array, theta_y: Array) -> tuple[Array, ...]:
-    """One segment in its base frame: end rotation E (N, 3, 3), end position p (N, 3) and the
-    mass moment W (N, 3) = Σ m_section·(section chord midpoint) of its own sections."""
+_SMALL_U = 1e-2  # below this θ², the PCC scalars come from their series (no cancellation)
+
+
+def _sin_ratios(u: Array) -> tuple[Array, Array, Array]:
+    """s = sin ρ/ρ, f = (1 − cos ρ)/ρ² and k = cos ρ for u = ρ² (N,), series below 1e-2."""
+    small = u < _SMALL_U
+    safe = np.where(small, 1.0, u)
+    rho = np.sqrt(safe)
+    s = np.sin(rho) / rho
+    f = (1.0 - np.cos(rho)) / safe
+    if small.any():
+        x = u[small]
+        s[small] = 1.0 + x * (-1.0 / 6.0 + x * (1.0 / 120.0 - x / 5040.0))
+        f[small] = 0.5 + x * (-1.0 / 24.0 + x * (1.0 / 720.0 - x / 40320.0))
+    return s, f, 1.0 - f * u
+
+
+def _pcc(theta_x: Array, theta_y: Array, length_m: float) -> tuple[Rot, Vec]:
+    """PCC end rotation and position in the segment's base frame (`control.pcc`'s closed
+    form), as components; series near θ = 0 (`_sin_ratios`)."""
+    u = theta_x * theta_x + theta_y * theta_y
+    s, f, k = _sin_ratios(u)
+    fxy = -f * theta_x * theta_y
+    sx, sy = s * theta_x, s * theta_y
+    R = (
+        1.0 - f * theta_x * theta_x,
+        fxy,
+        -sx,
+        fxy,
+        1.0 - f * theta_y * theta_y,
+        -sy,
+        sx,
+        sy,
+        k,
+    )
+    return R, (length_m * f * theta_x, length_m * f * theta_y, -length_m * s)
+
+
+def _dot(a: Vec, b: Vec) -> Array:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]  # type: ignore[return-value]
+
+
+def _row_times(r: Vec, R: Rot) -> Vec:
+    """Row vector r times R: r·R."""
+    return (
+        r[0] * R[0] + r[1] * R[3] + r[2] * R[6],
+        r[0] * R[1] + r[1] * R[4] + r[2] * R[7],
+        r[0] * R[2] + r[1] * R[5] + r[2] * R[8],
+    )
+
+
+def _times(R: Rot, v: Vec) -> Vec:
+    """R·v."""
+    return (
+        R[0] * v[0] + R[1] * v[1] + R[2] * v[2],
+        R[3] * v[0] + R[4] * v[1] + R[5] * v[2],
+        R[6] * v[0] + R[7] * v[1] + R[8] * v[2],
+    )
+
+
+def _compose(A: Rot, B: Rot) -> Rot:
+    """A·B."""
+    return tuple(
+        A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j]
+        for i in range(3)
+        for j in range(3)
+    )
+
+
+def _segment_end(seg: SegmentDescription, theta_x: Array, theta_y: Array) -> tuple[Rot, Vec, Vec]:
+    """One segment in its base frame: end rotation E, end position p and the mass moment
+    W = Σ m_section·(section chord midpoint) of its own sections (as `control.urdf`)."""
     k = seg.sections
-    R_s, p_s = pcc_transforms(theta_x / k, theta_y / k, seg.length_m / k)
-    E = R_s
-    p = p_s.copy()
-    W = (seg.mass_kg / k) * 0.5 * p_s
+    m = seg.mass_kg / k
+    R_s, p_s = _pcc(theta_x / k, theta_y / k, seg.length_m / k)
+    E, p = R_s, p_s
+    W: Vec = (0.5 * m * p_s[0], 0.5 * m * p_s[1], 0.5 * m * p_s[2])
     for _ in range(1, k):
-        step = np.einsum("nij,nj->ni", E, p_s)
-        W = W + (seg.mass_kg / k) * (p + 0.5 * step)
-        p = p + step
-        E = np.matmul(E, R_s)
+        step = _times(E, p_s)
+        W = tuple(w + m * (a + 0.5 * b) for w, a, b in zip(W, p, step, strict=True))  # type: ignore[assignment]
+        p = tuple(a + b for a, b in zip(p, step, strict=True))  # type: ignore[assignment]
+        E = _compose(E, R_s)
     return E, p, W
 
 
-class _Chain(NamedTuple):
-    """World frames and mass moments of the arm for a batch of configurations."""
+def _segment_height_moment(
+    seg: SegmentDescription, theta_x: Array, theta_y: Array, r: Vec, M: float, Y: Vec
+) -> Array:
+    """r·(W + M·p + E·Y) (N,) [kg·m]: Σ m·height, relative to the segment's base, of its own
+    sections and of the mass M beyond its end (mass moment Y in the end frame), with r the
+    world z axis in the base frame. Only its derivative in (θx, θy) is used."""
+    k = seg.sections
+    m = seg.mass_kg / k
+    R_s, p_s = _pcc(theta_x / k, theta_y / k, seg.length_m / k)
+    row, z = r, 0.0
+    acc: Array | float = 0.0
+    for _ in range(k):
+        dz = _dot(row, p_s)
+        acc = acc + m * (z + 0.5 * dz)
+        z = z + dz
+        row = _row_times(row, R_s)
+    return acc + M * z + _dot(row, Y)  # type: ignore[return-value]
 
-    R_base: list[Array]
-    """R_world_base of each segment (N, 3, 3)."""
-    o_base: list[Array]
-    """Origin of each segment's base frame (N, 3)."""
-    E: list[Array]
-    p: list[Array]
-    W: list[Array]
+
+class _Statics(NamedTuple):
+    """What each segment's gravity load needs, for a batch of configurations."""
+
+    r: list[Vec]
+    """World z axis in each segment's base frame (the third row of R_world_base)."""
     M_after: list[float]
     """Mass beyond each segment's end: its connector and every later body [kg]."""
-    Y_after: list[Array]
-    """Mass moment of those bodies in the segment's end frame (N, 3) [kg·m]."""
+    Y_after: list[Vec]
+    """Mass moment of those bodies in the segment's end frame [kg·m]."""
     moment_z: Array
-    """Σ m·z over all lumped masses (N,) [kg·m]."""
+    """Σ m·z over all lumped masses (N,) [kg·m] (z from the mount)."""
 
 
-def _chain(robot: Robot, Q: Array) -> _Chain:
+def _statics(robot: Robot, Q: Array) -> _Statics:
     desc = robot.description
-    n = Q.shape[0]
-    R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    o = np.zeros((n, 3))
-    o[:, 2] = -Q[:, 0]
-    moment_z = desc.prismatic.stage_mass_kg * o[:, 2]
-    R_base, o_base, Es, ps, Ws, ends = [], [], [], [], [], []
-    bodies = []  # per segment: (mass, world moment) of its own sections and of its connector
-    for i, seg in enumerate(desc.segments):
-        E, p, W = _segment_frames(seg, Q[:, 1 + 2 * i], Q[:, 2 + 2 * i])
-        R_base.append(R)
-        o_base.append(o)
-        Es.append(E)
-        ps.append(p)
-        Ws.append(W)
-        own = seg.mass_kg * o + np.einsum("nij,nj->ni", R, W)
-        o_end = o + np.einsum("nij,nj->ni", R, p)
-        R = np.matmul(R, E)
-        axis = R[:, :, 2]  # the connector continues along the end frame's −z
-        conn = seg.connector_mass_kg * (o_end - 0.5 * seg.connector_length_m * axis)
-        ends.append((o_end, R))
-        bodies.append((seg.mass_kg, own, seg.connector_mass_kg, conn))
-        moment_z = moment_z + own[:, 2] + conn[:, 2]
-        o = o_end - seg.connector_length_m * axis
-    M_after: list[float] = [0.0] * len(bodies)
-    Y_after: list[Array] = [np.zeros((n, 3))] * len(bodies)
-    mass, moment = 0.0, np.zeros((n, 3))
-    for i in reversed(range(len(bodies))):
-        m_own, own, m_conn, conn = bodies[i]
-        mass += m_conn
-        moment = moment + conn
-        o_end, R_end = ends[i]
-        M_after[i] = mass
-        Y_after[i] = np.einsum("nji,nj->ni", R_end, moment - mass * o_end)
-        mass += m_own
-        moment = moment + own
-    return _Chain(R_base, o_base, Es, ps, Ws, M_after, Y_after, moment_z)
+    segs = desc.segments
+    ends = [_segment_end(seg, Q[:, 1 + 2 * i], Q[:, 2 + 2 * i]) for i, seg in enumerate(segs)]
+    r: list[Vec] = [(0.0, 0.0, 1.0)]
+    for E, _, _ in ends[:-1]:
+        r.append(_row_times(r[-1], E))
+    # Backward: connector i at (0, 0, −l_c/2) of end frame i; segment i+1's base frame at
+    # (0, 0, −l_c), aligned with it (connectors are straight).
+    n = len(segs)
+    M_after: list[float] = [0.0] * n
+    Y_after: list[Vec] = [(0.0, 0.0, 0.0)] * n
+    mass_beyond, moment_beyond = 0.0, (0.0, 0.0, 0.0)  # beyond segment i+1's base, its frame
+    for i in reversed(range(n)):
+        seg = segs[i]
+        M_after[i] = seg.connector_mass_kg + mass_beyond
+        Y_after[i] = (
+            moment_beyond[0],
+            moment_beyond[1],
+            moment_beyond[2]
+            - 0.5 * seg.connector_mass_kg * seg.connector_length_m
+            - mass_beyond * seg.connector_length_m,
+        )
+        E, p, W = ends[i]
+        EY = _times(E, Y_after[i])
+        moment_beyond = tuple(w + M_after[i] * a + b for w, a, b in zip(W, p, EY, strict=True))  # type: ignore[assignment]
+        mass_beyond = seg.mass_kg + M_after[i]
+    moment_z = np.broadcast_to(moment_beyond[2], (Q.shape[0],)) - desc.moving_mass_kg * Q[:, 0]
+    return _Statics(r, M_after, Y_after, np.asarray(moment_z, dtype=float))
 
 
 def potential_energies(robot: Robot, Q: Array) -> Array:
@@ -137,47 +219,93 @@ def potential_energies(robot: Robot, Q: Array) -> Array:
     Zero at the mount's height; the lumped masses sit where the generated URDF puts them.
     """
     Q = np.asarray(Q, dtype=float)
-    return robot.description.gravity_m_s2 * _chain(robot, Q).moment_z
+    return robot.description.gravity_m_s2 * _statics(robot, Q).moment_z
 
 
-def _segment_gravity(robot: Robot, chain: _Chain, Q: Array, i: int, rows: Array) -> Array:
-    """(g_θx, g_θy) of segment i for the configurations Q[rows], shape (len(rows), 2)."""
+def _take(v: Vec, rows: NDArray[np.int64]) -> Vec:
+    return tuple(x[rows] if isinstance(x, np.ndarray) else x for x in v)  # type: ignore[return-value]
+
+
+def _pcc_scalars(u: Array) -> tuple[Array, Array, Array, Array]:
+    """s, f (`_sin_ratios`) and their derivatives ds/du, df/du for u = ρ² (N,)."""
+    s, f, k = _sin_ratios(u)
+    small = u < _SMALL_U
+    safe = np.where(small, 1.0, u)
+    ds = (k - s) / (2.0 * safe)
+    df = (0.5 * s - f) / safe
+    if small.any():
+        x = u[small]
+        ds[small] = -1.0 / 6.0 + x * (1.0 / 60.0 - x / 1680.0)
+        df[small] = -1.0 / 24.0 + x * (1.0 / 360.0 - x / 13440.0)
+    return s, f, ds, df
+
+
+def _one_section_gravity(
+    seg: SegmentDescription, tx: Array, ty: Array, r: Vec, M: float, Y: Vec, g0: float
+) -> tuple[Array, Array]:
+    """(g_θx, g_θy) of a one-section segment in closed form: with c = r, A = c·(θx, θy, 0),
+    B = Y·(θx, θy, 0), a = m/2 + M and l the length, `_segment_height_moment` is
+    c·Y + f·(a l A − A B − c_z Y_z u) + s·(−a l c_z − A Y_z + c_z B); this is its gradient."""
+    c0, c1, c2 = r
+    Y0, Y1, Y2 = Y
+    u = tx * tx + ty * ty
+    s, f, ds, df = _pcc_scalars(u)
+    al = (0.5 * seg.mass_kg + M) * seg.length_m
+    A = c0 * tx + c1 * ty
+    B = tx * Y0 + ty * Y1
+    radial = 2.0 * (df * (al * A - A * B - c2 * Y2 * u) + ds * (-al * c2 - A * Y2 + c2 * B))
+    gx = (
+        radial * tx + f * (al * c0 - c0 * B - A * Y0 - 2.0 * c2 * Y2 * tx) + s * (c2 * Y0 - c0 * Y2)
+    )
+    gy = (
+        radial * ty + f * (al * c1 - c1 * B - A * Y1 - 2.0 * c2 * Y2 * ty) + s * (c2 * Y1 - c1 * Y2)
+    )
+    return g0 * gx, g0 * gy
+
+
+def _segment_gravity(
+    robot: Robot, st: _Statics, Q: Array, i: int, rows: NDArray[np.int64]
+) -> Array:
+    """(g_θx, g_θy) of segment i for the configurations Q[rows], shape (len(rows), 2).
+
+    Segment i's bend moves its own sections and, rigidly, everything after its end, so
+    ∂V/∂θ = g₀·∂/∂θ [r·(W + M·p + E·Y)] (`_segment_height_moment`): in closed form for one
+    section, else by central differences of 1e-5 rad (error ~1e-10 N·m).
+    """
     seg = robot.description.segments[i]
-    row = chain.R_base[i][rows, 2, :]
-    M, Y = chain.M_after[i], chain.Y_after[i][rows]
-    out = np.empty((row.shape[0], 2))
+    g0 = robot.description.gravity_m_s2
+    r, M, Y = _take(st.r[i], rows), st.M_after[i], _take(st.Y_after[i], rows)
+    tx, ty = Q[rows, 1 + 2 * i], Q[rows, 2 + 2 * i]
+    out = np.empty((rows.shape[0], 2))
+    if seg.sections == 1:
+        out[:, 0], out[:, 1] = _one_section_gravity(seg, tx, ty, r, M, Y, g0)
+        return out
     h = _FD_STEP_RAD
-    for j in (0, 1):
-        local = []
-        for sign in (1.0, -1.0):
-            tx, ty = Q[rows, 1 + 2 * i], Q[rows, 2 + 2 * i]
-            if j == 0:
-                tx = tx + sign * h
-            else:
-                ty = ty + sign * h
-            E, p, W = _segment_frames(seg, tx, ty)
-            local.append(W + M * p + np.einsum("nij,nj->ni", E, Y))
-        dF = (local[0] - local[1]) / (2.0 * h)
-        out[:, j] = robot.description.gravity_m_s2 * np.einsum("ni,ni->n", row, dF)
+    scale = g0 / (2.0 * h)
+    out[:, 0] = scale * (
+        _segment_height_moment(seg, tx + h, ty, r, M, Y)
+        - _segment_height_moment(seg, tx - h, ty, r, M, Y)
+    )
+    out[:, 1] = scale * (
+        _segment_height_moment(seg, tx, ty + h, r, M, Y)
+        - _segment_height_moment(seg, tx, ty - h, r, M, Y)
+    )
     return out
 
 
 def gravity_forces(robot: Robot, Q: Array) -> Array:
     """g(q) = ∂V/∂q (N, nq) for configurations Q (N, nq), vectorized.
 
-    Segment i's bend moves its own sections and, rigidly, everything after its end, so with
-    r the third row of R_world_base, M and Y the mass and mass moment (end frame) beyond it:
-    ∂V/∂θ = g₀·r·∂(W + M·p + E·Y)/∂θ. Only that segment-local function is differentiated
-    (central differences, 1e-5 rad: error ~1e-10 N·m). The prismatic row is −g₀·mass.
+    Bending rows as `_segment_gravity`; the prismatic row is −g₀·(moving mass).
     """
     Q = np.asarray(Q, dtype=float)
     desc = robot.description
-    chain = _chain(robot, Q)
+    st = _statics(robot, Q)
     G = np.empty_like(Q)
     G[:, 0] = -desc.gravity_m_s2 * desc.moving_mass_kg
     rows = np.arange(Q.shape[0])
     for i in range(desc.n_segments):
-        G[:, 1 + 2 * i : 3 + 2 * i] = _segment_gravity(robot, chain, Q, i, rows)
+        G[:, 1 + 2 * i : 3 + 2 * i] = _segment_gravity(robot, st, Q, i, rows)
     return G
 
 
@@ -196,17 +324,29 @@ def _segment_allocation(robot: Robot) -> list[tuple[Array, Array, Array]]:
 def _chamber_load(alloc: tuple[Array, Array, Array], tau_seg: Array) -> Array:
     """Largest chamber pressure / limit (N,) for segment demands τ_seg (N, 2)."""
     pinv, null, limits = alloc
-    raw = tau_seg @ pinv.T  # minimum-norm pressures (N, 3), some negative
-    lift = np.max(-raw / null, axis=1)  # raise the lowest chamber to 0
-    return np.max((raw + lift[:, None] * null) / limits, axis=1)
+    tx, ty = tau_seg[:, 0], tau_seg[:, 1]
+    raw = [pinv[j, 0] * tx + pinv[j, 1] * ty for j in range(3)]  # minimum-norm, some < 0
+    lift = np.maximum(np.maximum(-raw[0] / null[0], -raw[1] / null[1]), -raw[2] / null[2])
+    loads = [(raw[j] + lift * null[j]) / limits[j] for j in range(3)]  # lowest chamber at 0
+    return np.maximum(np.maximum(loads[0], loads[1]), loads[2])
 
 
 def _prismatic_load(robot: Robot, q_p: Array) -> Array:
-    """PAM (or piston) pressure / limit (N,) holding the stage at extensions q_p (N,)."""
+    """PAM (or piston) pressure / limit (N,) holding the stage at extensions q_p (N,).
+
+    p₀(q_p) at rest as `PamModel.zero_force_pressure_pa(q_p, 0)`, vectorized (np.interp holds
+    the end values outside the curve's range, as the model's interpolation does).
+    """
     desc = robot.description
+    pr = desc.prismatic
+    pam = robot.pam
     tau_p = -desc.gravity_m_s2 * desc.moving_mass_kg  # K = 0 on this row: τ_p = g_p
-    unique, inverse = np.unique(q_p, return_inverse=True)
-    p0 = np.array([robot.pam.zero_force_pressure_pa(float(x), 0.0) for x in unique])[inverse]
+    w = pam.contraction_weight(0.0)
+    xs = np.asarray(pr.pam_curve_position_m, dtype=float)
+    p_s = w * np.interp(q_p, xs, pr.pam_contraction_pa) + (1.0 - w) * np.interp(
+        q_p, xs, pr.pam_relaxation_pa
+    )
+    p0 = p_s - pam.weight_pressure_pa
     a_piston, a_pam = float(robot.A[0, -2]), float(robot.A[0, -1])
     lim_piston, lim_pam = robot.pressure_limits_pa[-2:]
     p_pam = p0 + tau_p / a_pam
@@ -236,13 +376,15 @@ def feasible(robot: Robot, Q: Array) -> NDArray[np.bool_]:
     """
     Q = np.asarray(Q, dtype=float)
     threshold = 1.0 - _LIMIT_MARGIN
-    alive = np.arange(Q.shape[0])
-    chain = _chain(robot, Q)
-    for i, alloc in enumerate(_segment_allocation(robot)):
+    alive = np.flatnonzero(_prismatic_load(robot, Q[:, 0]) <= threshold)
+    st = _statics(robot, Q)
+    allocs = _segment_allocation(robot)
+    # Tip segment first: on the default arm it rejects the most samples.
+    for i in reversed(range(len(allocs))):
+        alloc = allocs[i]
         k = robot.K[1 + 2 * i, 1 + 2 * i]
-        tau = k * Q[alive, 1 + 2 * i : 3 + 2 * i] + _segment_gravity(robot, chain, Q, i, alive)
+        tau = k * Q[alive, 1 + 2 * i : 3 + 2 * i] + _segment_gravity(robot, st, Q, i, alive)
         alive = alive[_chamber_load(alloc, tau) <= threshold]
-    alive = alive[_prismatic_load(robot, Q[alive, 0]) <= threshold]
     out = np.zeros(Q.shape[0], dtype=bool)
     out[alive] = True
     return out
@@ -301,22 +443,67 @@ def _pilot_radii(robot: Robot, limit: Array, rng: np.random.Generator) -> Array:
     return seen
 
 
+class _Checker:
+    """`feasible` over batches of proposals, on `workers` threads (numpy's loops release the
+    GIL); returns each batch's feasible rows, in order, so results do not depend on it."""
+
+    def __init__(self, robot: Robot, workers: int) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.robot = robot
+        self.pool = ThreadPoolExecutor(workers) if workers > 1 else None
+
+    def keep(self, batches: list[Array]) -> list[Array]:
+        def one(Q: Array) -> Array:
+            return Q[feasible(self.robot, Q)]
+
+        if self.pool is None:
+            return [one(Q) for Q in batches]
+        return list(self.pool.map(one, batches))
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
+
+
+_ROUND = 4  # batches proposed per round (fixed, so the samples do not depend on `workers`)
+
+
 def sample_configurations(
     robot: Robot,
     n: int,
     prismatic: bool,
     rng: np.random.Generator,
     bend_limit_rad: float = DEFAULT_BEND_LIMIT_RAD,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
 ) -> Array:
     """`n` configurations (n, nq) the arm can hold within its pressure limits.
 
     Bends uniform over the feasible set (within |θ_i| ≤ `bend_limit_rad` [rad]); q_p uniform
-    over [0, stroke] [m] when `prismatic`, else 0. See the module docstring.
+    over [0, stroke] [m] when `prismatic`, else 0. See the module docstring. `workers`
+    threads check the proposals; `progress(k)` is called with the samples found so far.
     """
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     if not bend_limit_rad > 0:
         raise ValueError(f"bend_limit_rad must be > 0, got {bend_limit_rad}")
+    checker = _Checker(robot, workers)
+    try:
+        return _sample(robot, n, prismatic, rng, bend_limit_rad, checker, progress)
+    finally:
+        checker.close()
+
+
+def _sample(
+    robot: Robot,
+    n: int,
+    prismatic: bool,
+    rng: np.random.Generator,
+    bend_limit_rad: float,
+    checker: _Checker,
+    progress: Callable[[int], None] | None,
+) -> Array:
     limit = np.full(robot.description.n_segments, float(bend_limit_rad))
     radii = np.minimum(limit, _RIM * _pilot_radii(robot, limit, rng))
     chunks: list[Array] = []
@@ -324,11 +511,13 @@ def sample_configurations(
     proposed = 0  # proposals drawn uniformly over the current discs (equivalently)
     while True:
         while count < n:
-            Q = _propose(robot, _BATCH, radii, prismatic, rng, area=True)
-            proposed += _BATCH
-            Q = Q[feasible(robot, Q)]
-            chunks.append(Q)
-            count += Q.shape[0]
+            batches = [_propose(robot, _BATCH, radii, prismatic, rng, True) for _ in range(_ROUND)]
+            proposed += _ROUND * _BATCH
+            for Q in checker.keep(batches):
+                chunks.append(Q)
+                count += Q.shape[0]
+            if progress is not None:
+                progress(min(count, n))
         Q = np.concatenate(chunks)
         reach = _bends(robot, Q).max(axis=0)
         # A sample near a disc's rim means the feasible set may extend past it: widen the
@@ -345,16 +534,71 @@ def sample_configurations(
             Q = _propose(robot, _BATCH, wider, prismatic, rng, area=True)
             Q = Q[(_bends(robot, Q) > radii).any(axis=1)][:missing]
             missing -= Q.shape[0]
-            Q = Q[feasible(robot, Q)]
+            Q = checker.keep([Q])[0]
             chunks.append(Q)
             count += Q.shape[0]
         radii = wider
 
 
-def tip_samples(robot: Robot, n: int, prismatic: bool, seed: int) -> Array:
+def tip_positions(robot: Robot, Q: Array) -> Array:
+    """Tip positions (N, 3) [m] in the world of configurations Q (N, nq), as
+    `Robot.tip_positions` (closed-form PCC frames and straight connectors), faster."""
+    Q = np.asarray(Q, dtype=float)
+    R: Rot | None = None
+    p: Vec = (0.0, 0.0, -Q[:, 0])
+    for i, seg in enumerate(robot.description.segments):
+        R_seg, p_seg = _pcc(Q[:, 1 + 2 * i], Q[:, 2 + 2 * i], seg.length_m)
+        lc = seg.connector_length_m
+        local = (p_seg[0] - lc * R_seg[2], p_seg[1] - lc * R_seg[5], p_seg[2] - lc * R_seg[8])
+        step = local if R is None else _times(R, local)
+        p = (p[0] + step[0], p[1] + step[1], p[2] + step[2])
+        R = R_seg if R is None else _compose(R, R_seg)
+    out = np.empty((Q.shape[0], 3))
+    for k in range(3):
+        out[:, k] = p[k]
+    return out
+
+
+def tip_samples(robot: Robot, n: int, prismatic: bool, seed: int, workers: int = 1) -> Array:
     """Tip positions (n, 3) [m] in the world of `n` feasible configurations."""
-    Q = sample_configurations(robot, n, prismatic, np.random.default_rng(seed))
-    return robot.tip_positions(Q)
+    Q = sample_configurations(robot, n, prismatic, np.random.default_rng(seed), workers=workers)
+    return tip_positions(robot, Q)
+
+
+class PairedSamples(NamedTuple):
+    """The workspace with the prismatic joint locked at 0 and with it, from one sampling."""
+
+    locked_m: Array
+    """Tip positions (n, 3) [m] with q_p = 0."""
+    prismatic_m: Array
+    """Tip positions (n, 3) [m] with q_p uniform over the stroke."""
+    q: Array
+    """The configurations (n, nq) of `prismatic_m`."""
+
+
+def paired_tip_samples(
+    robot: Robot,
+    n: int,
+    seed: int,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> PairedSamples:
+    """Both workspaces from one sampling (half the work of two `tip_samples` calls).
+
+    The bends that can be held do not depend on q_p (gravity's moments and K do not change
+    when the arm translates), so the feasible set is (feasible bends) × (feasible q_p): the
+    samples with the prismatic joint, with q_p set to 0, are samples of the locked set —
+    each set uniform over itself, as `tip_samples` gives it, though not independent.
+    """
+    Q = sample_configurations(
+        robot, n, True, np.random.default_rng(seed), workers=workers, progress=progress
+    )
+    if _prismatic_load(robot, np.zeros(1))[0] > 1.0 - _LIMIT_MARGIN:
+        raise ValueError("the stage cannot be held at q_p = 0 within the PAM's pressure limit")
+    with_p = tip_positions(robot, Q)
+    locked = with_p.copy()
+    locked[:, 2] += Q[:, 0]
+    return PairedSamples(locked, with_p, Q)
 
 
 # --- voxel occupancy -----------------------------------------------------------------------
@@ -505,6 +749,7 @@ def default_voxel_m(points: Array, samples_per_voxel: float = 4.0) -> float:
 # --- shell fit (the paper's estimator) -----------------------------------------------------
 
 _SHELL_QUANTILE = 0.01
+_CENTRE_SAMPLES = 100_000
 
 
 class ShellFit(NamedTuple):
@@ -544,9 +789,11 @@ def fit_shell(points: Array) -> ShellFit:
     insensitive to a few stray samples). Cap: cos of the polar angle from −z is uniform on
     [cos cap, 1] for a uniform sector; its 1 % quantile, corrected alike, gives the cap.
     """
-    P = _points(points)
-    if P.shape[0] < 10:
+    P_all = _points(points)
+    if P_all.shape[0] < 10:
         raise ValueError("fit_shell needs at least 10 samples")
+    # The centre from an evenly strided subset (its spread is a mean: 1e5 samples pin it).
+    P = P_all[:: max(1, P_all.shape[0] // _CENTRE_SAMPLES)]
     z_lo, z_hi = float(P[:, 2].min()), float(P[:, 2].max())
     reach = float(np.hypot(P[:, 0], P[:, 1]).max()) + (z_hi - z_lo)
     # Coarse scan (the spread need not be unimodal far off), then golden-section refinement.
@@ -567,7 +814,7 @@ def fit_shell(points: Array) -> ShellFit:
             d = a + ratio * (b - a)
             fd = _distance_spread(P, d)
     z = 0.5 * (a + b)
-    rel = P - np.array([0.0, 0.0, z])
+    rel = P_all - np.array([0.0, 0.0, z])
     dist = np.linalg.norm(rel, axis=1)
     cube_lo, cube_hi = _uniform_range(dist**3, _SHELL_QUANTILE)
     cube_lo = max(cube_lo, 0.0)
