@@ -388,8 +388,9 @@ def test_default_scene_objects_rest_on_the_table() -> None:
 def test_lowered_stage_does_not_push_the_tip_far_into_the_table(
     description: RobotDescription,
 ) -> None:
-    """PAM vented, piston at 1 bar: the straight arm's tip stays within 5 mm of the table top."""
-    plant = SimPlant(description, PlantConfig())
+    """PAM vented, piston at 1 bar: the straight arm's tip stays within 5 mm of the table top
+    (a table 1 cm above the fully extended tip; the default one is out of its reach)."""
+    plant = SimPlant(description, PlantConfig(), Scene(table_z_m=-0.36))
     plant.command(channels(c6=1e5), False)
     depth = []
     for _ in range(2000):

@@ -1,0 +1,313 @@
+"""`sopra experiment all`: every experiment, one Markdown report beside the paper's numbers.
+
+Runs the workspace analysis (when `webapp.experiments.workspace` is available), tracking
+(lockstep), payload, the pick tasks (through Zenoh, real time) and lateral, writes their PNGs
+into the output directory and `report.md` (plus `results.json`) there. An experiment that
+raises is reported with its error and the others still run. `quick` shrinks every size
+(one tracking shape, one task run, shorter circles, fewer workspace samples) for a smoke run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from control.description import RobotDescription
+from hw.sim.config import PlantConfig
+
+Progress = Callable[[str], None]
+PAPER_WORKSPACE_INCREASE_PCT = 116.0
+PAPER_TASK_SUCCESSES = "10/10"
+WORKSPACE_SAMPLES = 1_000_000
+WORKSPACE_SAMPLES_QUICK = 5000
+
+
+def plant_lines(p: dict[str, Any]) -> list[str]:
+    """The simulated plant's mismatch and noise, as experiment reports state them."""
+    return [
+        f"plant mismatch: masses ×{p['mass_scale']:.2f}, stiffness ×{p['stiffness_scale']:.2f}, "
+        f"damping ×{p['damping_scale']:.2f}, measured chamber matrix "
+        f"{'yes' if p['measured_chamber_matrix'] else 'no'}, PAM curves "
+        f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa, piston friction {p['piston_friction_n']:g} N",
+        f"mocap noise: {p['mocap_position_noise_m'] * 1e3:.1f} mm, "
+        f"{p['mocap_rotation_noise_rad'] * 1e3:.1f} mrad; latency {p['mocap_latency_s'] * 1e3:.0f} "
+        f"ms; valves τ {p['valve_time_constant_s'] * 1e3:.0f} ms",
+    ]
+
+
+def _workspace(
+    description: RobotDescription, out_dir: Path, quick: bool, seed: int, progress: Progress
+) -> dict[str, Any]:
+    """`webapp.experiments.workspace.run_workspace` with its figures, if that module exists."""
+    try:
+        from webapp.experiments.workspace import run_workspace
+    except ImportError as exc:
+        return {"missing": f"webapp.experiments.workspace is not importable ({exc})"}
+
+    def report(stage: str, done: int, total: int) -> None:
+        if done >= total:
+            progress(f"  {stage}: {total:,} samples")
+
+    samples = WORKSPACE_SAMPLES_QUICK if quick else WORKSPACE_SAMPLES
+    return dict(run_workspace(description, samples, out_dir=out_dir, seed=seed, progress=report))
+
+
+def run_all(
+    description: RobotDescription,
+    out_dir: Path,
+    *,
+    quick: bool = False,
+    runs: int | None = None,
+    seed: int = 0,
+    progress: Progress = lambda _m: None,
+    config_path: str | None = None,
+) -> dict[str, Any]:
+    """Every experiment; writes `out_dir/report.md` and `results.json`; returns the results."""
+    from webapp.experiments.lateral import run_lateral
+    from webapp.experiments.payload import max_payload
+    from webapp.experiments.tasks import run_tasks
+    from webapp.experiments.tracking import run_tracking
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = runs if runs is not None else (1 if quick else 10)
+    steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
+        ("workspace", lambda: _workspace(description, out_dir, quick, seed, progress)),
+        (
+            "tracking",
+            lambda: run_tracking(
+                description,
+                shapes=["circle"] if quick else None,
+                out_dir=out_dir,
+                progress=progress,
+                config_path=config_path,
+            ),
+        ),
+        (
+            "payload",
+            lambda: max_payload(
+                description, resolution_kg=0.02 if quick else 0.005, progress=progress
+            ),
+        ),
+        ("tasks", lambda: run_tasks(description, runs=runs, seed=seed, progress=progress)),
+        (
+            "lateral",
+            lambda: run_lateral(
+                description, duration_s=6.0 if quick else 12.0, out_dir=out_dir, progress=progress
+            ),
+        ),
+    ]
+    results: dict[str, Any] = {
+        "simulation": True,
+        "quick": quick,
+        "plant": dataclasses.asdict(PlantConfig()),
+        "seconds": {},
+        "errors": {},
+    }
+    for name, step in steps:
+        progress(f"[{name}]")
+        t0 = time.monotonic()
+        try:
+            results[name] = step()
+        except Exception as exc:  # one broken experiment must not hide the others
+            results[name] = {"error": f"{exc!r}"}
+            results["errors"][name] = traceback.format_exc()
+            progress(f"  {name} failed: {exc!r}")
+        results["seconds"][name] = time.monotonic() - t0
+    report = out_dir / "report.md"
+    report.write_text(render_markdown(results, out_dir))
+    (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    results["report"] = str(report)
+    progress(f"wrote {report}")
+    return results
+
+
+def _pct(v: float) -> str:
+    return f"{v:+.0f} %"
+
+
+def _cm(v: float) -> str:
+    return f"{v * 100:.2f} cm"
+
+
+def _section_workspace(r: dict[str, Any]) -> list[str]:
+    lines = ["## Workspace (task-space volume, model only)", ""]
+    if "missing" in r or "error" in r:
+        return [*lines, f"Not run: {r.get('missing') or r.get('error')}", ""]
+    paper = r.get("paper", {})
+    ratio = paper.get("ratio", 1.0 + PAPER_WORKSPACE_INCREASE_PCT / 100.0)
+    increase = paper.get("increase_pct", PAPER_WORKSPACE_INCREASE_PCT)
+    lines += [
+        "| method | without prismatic | with prismatic | ratio | increase |",
+        "|---|---|---|---|---|",
+        f"| paper: {paper.get('method', 'fitted hemispherical shells')} | — | — | "
+        f"×{ratio:.2f} | +{increase:.0f} % |",
+    ]
+    volumes = r.get("volumes") or {
+        r.get("method", "voxel"): {
+            "without_m3": r["volume_without_m3"],
+            "with_m3": r["volume_with_m3"],
+            "ratio": r["ratio"],
+            "increase_pct": r["increase_pct"],
+        }
+    }
+    for method, v in volumes.items():
+        primary = " (primary)" if method == r.get("method") else ""
+        ratio_s = "–" if v.get("ratio") is None else f"×{v['ratio']:.2f}"
+        inc_s = "–" if v.get("increase_pct") is None else _pct(v["increase_pct"])
+        lines.append(
+            f"| ours: {method}{primary} | {v['without_m3'] * 1e3:.3f} L | "
+            f"{v['with_m3'] * 1e3:.3f} L | {ratio_s} | {inc_s} |"
+        )
+    lines += [
+        "",
+        f"{r.get('samples', '?'):,} samples per mode, seed {r.get('seed', '?')}, "
+        f"{r.get('seconds', float('nan')):.1f} s. The workspace is the model's (actuator-"
+        "feasible static configurations), not the plant's.",
+    ]
+    if r.get("explanation"):
+        lines += ["", str(r["explanation"])]
+    return [*lines, ""]
+
+
+def _section_tracking(r: dict[str, Any]) -> list[str]:
+    lines = [f"## Trajectory tracking ({r.get('mode', '')})", ""]
+    if "error" in r:
+        return [*lines, f"Failed: {r['error']}", ""]
+    lines += [
+        "| shape | paper mean (hw) | ours mean | ours max | locked joint: mean | max |",
+        "|---|---|---|---|---|---|",
+    ]
+    locked = r.get("without_prismatic", {})
+    for name in ("helix", "circle", "line"):
+        if name not in r:
+            continue
+        e, lk = r[name], locked.get(name, {})
+        lines.append(
+            f"| {name} | {_cm(e['paper_mean_tip_error_m'])} | {_cm(e['mean_tip_error_m'])} | "
+            f"{_cm(e['max_tip_error_m'])} | {_cm(lk.get('mean_tip_error_m', float('nan')))} | "
+            f"{_cm(lk.get('max_tip_error_m', float('nan')))} |"
+        )
+    return [*lines, ""]
+
+
+def _section_payload(r: dict[str, Any]) -> list[str]:
+    lines = ["## Payload", ""]
+    if "error" in r:
+        return [*lines, f"Failed: {r['error']}", ""]
+    lines += [
+        "| | paper (hw) | ours |",
+        "|---|---|---|",
+        f"| largest payload, joint still fully contracts | 200 g (SoPrA alone: 75 g) | "
+        f"{r['max_payload_kg'] * 1e3:.0f} g (±{r.get('resolution_kg', 0) * 1e3:.0f} g) |",
+        "",
+        f"Criterion: {r.get('criterion', r.get('note', ''))}.",
+        "",
+    ]
+    return lines
+
+
+def _section_tasks(r: dict[str, Any]) -> list[str]:
+    lines = [f"## Pick tasks ({r.get('mode', '')})", ""]
+    if "error" in r:
+        return [*lines, f"Failed: {r['error']}", ""]
+    lines += [
+        "| task | paper (hw) | ours, with prismatic | ours, joint locked contracted |",
+        "|---|---|---|---|",
+    ]
+    locked = r.get("without_prismatic", {})
+    reasons = []
+    for name in ("pick_place_table", "pick_from_container"):
+        if name not in r:
+            continue
+        e, lk = r[name], locked.get(name, {})
+        lines.append(
+            f"| {name}: {e.get('task', '')} | {PAPER_TASK_SUCCESSES} | "
+            f"{e['successes']}/{e['runs']} | {lk.get('successes', 0)}/{lk.get('runs', 0)} |"
+        )
+        for label, entry in (("with prismatic", e), ("locked", lk)):
+            for reason, n in entry.get("failure_reasons", {}).items():
+                reasons.append(f"- {name}, {label}, {n}×: {reason}")
+    lines += [
+        "",
+        f"Success judged from the object's pose in the plant (inside the target roll, or within "
+        f"{r.get('place_tolerance_m', 0.02) * 100:.0f} cm of the place point on the table); "
+        f"object start varied by up to {r.get('start_jitter_m', 0) * 1e3:.0f} mm "
+        f"(seed {r.get('seed')}). The paper reports no runs without the joint.",
+    ]
+    if reasons:
+        lines += ["", "Failures:", *reasons]
+    return [*lines, ""]
+
+
+def _section_lateral(r: dict[str, Any]) -> list[str]:
+    lines = [f"## Lateral stiffness ({r.get('mode', '')})", ""]
+    if "error" in r:
+        return [*lines, f"Failed: {r['error']}", ""]
+    lines += [
+        "| case | stage lateral max / rms | shaft lateral force max | shaft moment at mount "
+        "max / rms | base push · tip reference (cos) | tip error mean / max |",
+        "|---|---|---|---|---|---|",
+    ]
+    for case in ("contracted", "extended"):
+        c = r[case]
+        d, f, m = (
+            c["stage_lateral_displacement_mm"],
+            c["shaft_lateral_force_n"],
+            c["shaft_moment_at_mount_nm"],
+        )
+        lines.append(
+            f"| {case} | {d['max']:.2f} / {d['rms']:.2f} mm | {f['max'] * 1e3:.0f} mN | "
+            f"{m['max'] * 1e3:.1f} / {m['rms'] * 1e3:.1f} N·mm | "
+            f"{c['base_push_vs_tip_reference_cos_mean']:.2f} | "
+            f"{c['mean_tip_error_m'] * 1e3:.1f} / {c['max_tip_error_m'] * 1e3:.1f} mm |"
+        )
+    lines += [
+        "",
+        f"Paper (hardware): {r['paper']}.",
+        f"Plant: {r['plant_shaft']} — so the stage cannot move laterally here; the loads the "
+        "shaft must resist are reported instead, and their direction follows the tip reference "
+        "as the paper observes for the base path.",
+        "",
+    ]
+    return lines
+
+
+def render_markdown(results: dict[str, Any], out_dir: Path) -> str:
+    """The report text; PNGs in `out_dir` are linked by their file names."""
+    p = results["plant"]
+    lines = [
+        "# SoPrA with the soft prismatic base: the paper's experiments in SIMULATION",
+        "",
+        "Every figure below comes from the simulated plant, not hardware. The plant differs "
+        "from the controller's model on purpose:",
+        "",
+        *[f"- {line}" for line in plant_lines(p)],
+        f"- mocap drop rate {p['mocap_drop_rate']:g}; plant step {p['dt_s'] * 1e3:g} ms",
+        "",
+    ]
+    if results.get("quick"):
+        lines += ["**Quick run**: reduced sizes (smoke test), not the full experiment.", ""]
+    lines += _section_workspace(results.get("workspace", {"missing": "not run"}))
+    lines += _section_tracking(results.get("tracking", {"error": "not run"}))
+    lines += _section_payload(results.get("payload", {"error": "not run"}))
+    lines += _section_tasks(results.get("tasks", {"error": "not run"}))
+    lines += _section_lateral(results.get("lateral", {"error": "not run"}))
+    pngs = sorted(out_dir.glob("*.png"))
+    if pngs:
+        lines += ["## Figures", ""]
+        lines += [f"![{png.stem}]({png.name})" for png in pngs]
+        lines.append("")
+    secs = results.get("seconds", {})
+    lines.append(
+        "Run times: " + ", ".join(f"{k} {v:.0f} s" for k, v in secs.items()) + "." if secs else ""
+    )
+    if results.get("errors"):
+        lines += ["", "## Errors", ""]
+        for name, tb in results["errors"].items():
+            lines += [f"{name}:", "```", tb.strip(), "```"]
+    return "\n".join(lines) + "\n"
