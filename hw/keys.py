@@ -78,6 +78,11 @@ class Keys:
         return f"{self.prefix}/alive/mocap"
 
     @property
+    def sim_fault(self) -> str:
+        """Fault injection requests to the SIMULATED bridge only (hw/sim/faults.py)."""
+        return f"{self.prefix}/sim/fault"
+
+    @property
     def alive_all(self) -> str:
         """Every liveliness token of this robot (for monitors)."""
         return f"{self.prefix}/alive/*"

@@ -354,6 +354,11 @@ class BridgeLink(_Endpoint):
         else:
             self._loop.call_soon_threadsafe(self._on_command, cmd, arrival_ns)
 
+    def subscribe(self, key: str, decode: Callable[[bytes], T], deliver: Arrival[T]) -> None:
+        """After `start()`: also receive `key` (e.g. the simulated bridge's fault injection);
+        `deliver(msg, arrival_ns)` runs on a Zenoh thread, malformed payloads are counted."""
+        self._subscribe(key, decode, deliver)
+
     @property
     def latest_command(self) -> tuple[ValveCommand, int] | None:
         """Newest valid valve command and its arrival time [ns] (for the valve watchdog)."""

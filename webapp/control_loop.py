@@ -7,13 +7,24 @@ compute time per step, start lateness against the schedule, misses (a step that 
 the next tick is due; skipped ticks count too) and the latency from the frame's arrival to
 the command's publication.
 
-Safety here is the minimum the loop itself needs: with no estimate, or mocap older than
-`stale_safe_s`, it sends the safe state (all channels vented); a latched e-stop does too.
+Watchdogs (issue 7). "Fresh" mocap is a frame with a new `seq` that the estimator took; a
+frame repeated with the same seq (a frozen mocap system) does not count. The frame period is
+the median of recent arrival intervals per seq step (robust to drops and to the loop sampling
+only the newest frame; `DEFAULT_FRAME_PERIOD_S` until there are enough). Then:
+- no fresh frame for more than `hold_periods` frame periods: the loop repeats the last
+  commanded pressures (the controller does not run on stale data), mode unchanged, fault
+  "mocap stale N ms: holding pressures"; it clears by itself when fresh frames return;
+- none for more than `stale_safe_s`: the safe state (all channels vented) and a latched
+  fault, kept until `clear_latched()` (`POST /api/reset`) even if frames come back;
+- `latch(fault)` from outside (the runtime on valve-bridge liveliness loss) does the same.
+With no estimate at all it sends the safe state (not latched); a latched e-stop does too.
+Fault transitions are kept in `fault_log` and passed to `on_fault`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import re
 import threading
 import time
 from collections import deque
@@ -34,6 +45,12 @@ from webapp.lockstep import frame_bodies
 Array = NDArray[np.float64]
 SPIN_S = 0.0012
 """The last part of each wait is slept outside asyncio, for sub-ms tick accuracy [s]."""
+DEFAULT_FRAME_PERIOD_S = 1.0 / 200.0
+"""Mocap frame period assumed until enough frames arrived to measure it [s]."""
+FRAME_PERIOD_WINDOW = 64
+"""Recent frame intervals the period estimate takes the median of."""
+MIN_INTERVALS = 8
+LATCHED_SUFFIX = "vented, latched until POST /api/reset"
 
 
 @dataclass
@@ -82,6 +99,7 @@ class ControlLoop:
         telemetry_hz: float = 50.0,
         stale_safe_s: float = 0.5,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        hold_periods: float = 3.0,
     ) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise ValueError(f"control rate must be in [1, 2000] Hz, got {rate_hz}")
@@ -92,6 +110,9 @@ class ControlLoop:
         self.period_ns = round(1e9 / rate_hz)
         self.telemetry_every = max(1, round(rate_hz / telemetry_hz))
         self.stale_safe_s = stale_safe_s
+        """No fresh mocap for longer than this: safe state and a latched fault [s]."""
+        self.hold_periods = hold_periods
+        """No fresh mocap for more than this many frame periods: hold the last pressures."""
         self.clock_ns = clock_ns
         self.stats = LoopStats()
         self.seq = 0
@@ -105,6 +126,16 @@ class ControlLoop:
         self.last_command: ValveCommand | None = None
         self._last_seq_used = -1
         self._frame_arrival_ns = 0
+        """Arrival of the newest fresh frame (new seq, taken by the estimator) [ns]."""
+        self._intervals_ns: deque[float] = deque(maxlen=FRAME_PERIOD_WINDOW)
+        self._period_s = DEFAULT_FRAME_PERIOD_S
+        self.latched: list[str] = []
+        """Faults that keep the safe state until `clear_latched()` (POST /api/reset)."""
+        self.fault_log: deque[tuple[int, str, bool]] = deque(maxlen=1000)
+        """Fault transitions: (clock_ns, fault text, True when raised / False when cleared)."""
+        self.on_fault: Callable[[str, bool], None] | None = None
+        """Called on the loop thread with (fault, raised) at each fault transition."""
+        self._fault_keys: dict[str, str] = {}
         self._stop = asyncio.Event()
         self._run_loop: asyncio.AbstractEventLoop | None = None
         self.lock = threading.RLock()
@@ -112,6 +143,9 @@ class ControlLoop:
         and commands arrive from the API's thread."""
         self.on_telemetry: Callable[[TelemetryState], None] | None = None
         """Called on the loop thread with each telemetry state published."""
+        self.on_command: Callable[[ValveCommand], None] | None = None
+        """Called on the loop thread with each valve command published (the recorder: it
+        must only enqueue)."""
 
     # --- commands (call on the loop thread) ------------------------------------------------
     def set_target(self, position_m: Array) -> None:
@@ -187,30 +221,97 @@ class ControlLoop:
                 next_tick += skipped * period
             await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick
 
-    def _take_frame(self) -> None:
+    def _take_frame(self, now_ns: int) -> None:
         latest = self.link.latest_mocap
         if latest is None:
             return
         frame, arrival = latest
         if frame.seq == self._last_seq_used:
-            return
+            return  # nothing new, or a frozen source repeating its frame: not fresh
         self._last_seq_used = frame.seq
-        if self.estimator.update(frame.seq, frame.t_ns, frame_bodies(frame)) is not None:
-            self._frame_arrival_ns = arrival
+        bodies = frame_bodies(frame)
+        last = self.estimator.estimate
+        est = self.estimator.update(frame.seq, frame.t_ns, bodies)
+        if est is None and last is not None and self.latched:
+            age = self.frame_age_s(now_ns)
+            if age is not None and age > self.stale_safe_s:
+                # A restarted mocap source counts seq from 0 again: start over from it.
+                self.estimator.reset()
+                est = self.estimator.update(frame.seq, frame.t_ns, bodies)
+                last = None
+        if est is None:
+            return
+        if last is not None and est.seq > last.seq and self._frame_arrival_ns:
+            self._intervals_ns.append((arrival - self._frame_arrival_ns) / (est.seq - last.seq))
+            if len(self._intervals_ns) >= MIN_INTERVALS:
+                median_s = float(np.median(np.fromiter(self._intervals_ns, float))) * 1e-9
+                self._period_s = min(max(median_s, 1e-4), self.stale_safe_s / self.hold_periods)
+        self._frame_arrival_ns = arrival
+
+    def frame_period_s(self) -> float:
+        """Mocap frame period, the median of recent arrival intervals per seq step [s]."""
+        return self._period_s
+
+    def frame_age_s(self, now_ns: int) -> float | None:
+        """Time since the newest fresh frame arrived [s], None before the first."""
+        if not self._frame_arrival_ns:
+            return None
+        return (now_ns - self._frame_arrival_ns) * 1e-9
+
+    def latch(self, fault: str) -> None:
+        """Keep the safe state with `fault` until `clear_latched()` (any thread)."""
+        with self.lock:
+            if fault not in self.latched:
+                self.latched.append(fault)
+
+    def clear_latched(self) -> list[str]:
+        """Forget the latched faults (re-arm); returns them."""
+        with self.lock:
+            cleared, self.latched = self.latched, []
+            return cleared
+
+    def _track_faults(self, now_ns: int, faults: list[str]) -> None:
+        """Log raised and cleared faults; numbers (ages) don't make a fault new."""
+        keys = {re.sub(r"\d+", "#", f): f for f in faults}
+        for key, text in keys.items():
+            if key not in self._fault_keys:
+                self.fault_log.append((now_ns, text, True))
+                if self.on_fault is not None:
+                    self.on_fault(text, True)
+        for key, text in self._fault_keys.items():
+            if key not in keys:
+                self.fault_log.append((now_ns, text, False))
+                if self.on_fault is not None:
+                    self.on_fault(text, False)
+        self._fault_keys = keys
 
     def step(self, now_ns: int) -> None:
         """One control period."""
-        self._take_frame()
+        self._take_frame(now_ns)
         est = self.estimator.estimate
-        age = self.link.mocap_age_s(now_ns)
+        age = self.frame_age_s(now_ns)
         pressure = np.zeros(self.controller.robot.n_channels)
-        faults = []
+        faults: list[str] = []
+        ran = False
+        if (
+            est is not None
+            and age is not None
+            and age > self.stale_safe_s
+            and not any(f.startswith("mocap stale") for f in self.latched)
+        ):
+            self.latched.append(f"mocap stale {age * 1e3:.0f} ms: {LATCHED_SUFFIX}")
         if self.estop:
-            mode = "estop"
+            mode, faults = "estop", list(self.latched)
+        elif self.latched:
+            mode, faults = "safe", list(self.latched)
         elif est is None or age is None:
             mode, faults = "safe", ["no mocap estimate"]
-        elif age > self.stale_safe_s:
-            mode, faults = "safe", [f"mocap stale ({age * 1e3:.0f} ms)"]
+        elif age > self.hold_periods * self.frame_period_s():
+            # Stale: repeat the last command rather than run the controller on old data.
+            if self.last_command is not None:
+                pressure = np.asarray(self.last_command.pressure_pa, dtype=float)
+            mode = "running" if self._trajectory is not None else "holding"
+            faults = [f"mocap stale {age * 1e3:.0f} ms: holding pressures"]
         else:
             ref = self.reference(now_ns)
             if ref is None:
@@ -221,6 +322,7 @@ class ControlLoop:
             )
             self.last_output = out
             pressure = out.pressure_pa
+            ran = True
             mode = "running" if self._trajectory is not None else "holding"
             if out.unreachable:
                 faults.append("target unreachable: holding")
@@ -232,10 +334,13 @@ class ControlLoop:
             gripper_closed=self.gripper_closed,
         )
         self.link.publish_valve_command(cmd)
-        if mode in ("running", "holding") and self._frame_arrival_ns:
+        if self.on_command is not None:
+            self.on_command(cmd)
+        if ran and self._frame_arrival_ns:
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
         self.last_command = cmd
         self.mode, self.faults = mode, faults
+        self._track_faults(now_ns, faults)
         if self.seq % self.telemetry_every == 0:
             state = self.telemetry(now_ns)
             self.link.publish_telemetry(state)
@@ -256,7 +361,9 @@ class ControlLoop:
         tip = est.p_world_tip if est is not None else np.zeros(3)
         target = self.target_m if self.target_m is not None else tip
         measured = self.link.latest_valve_state
-        age = self.link.mocap_age_s(now_ns)
+        age = self.frame_age_s(now_ns)  # of fresh frames: a frozen source shows as stale
+        if age is None:
+            age = self.link.mocap_age_s(now_ns)
         return TelemetryState(
             t_ns=time.time_ns(),
             q=as_floats(q),

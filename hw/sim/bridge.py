@@ -9,11 +9,15 @@ the mocap rate and valve state at the valve rate. Wire stamps (`t_ns`) are wall-
 Its own watchdog vents every channel to 0 Pa and sets `fault` when no valid command arrived
 for `valve_timeout_s`; the next valid command clears the fault. The plant clamps every
 channel to its limit whatever it is sent.
+
+With `fault_injection` (`--fault-injection`, tests only) it also obeys fault requests on
+`sopra/<robot>/sim/fault` that drop, delay or freeze its mocap frames (hw/sim/faults.py).
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -26,6 +30,7 @@ from hw.link import BridgeLink
 from hw.messages import ValveCommand, ValveState
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
+from hw.sim.faults import MocapFaults, SimFault, decode_sim_fault
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
 from hw.sim.scene import Scene
@@ -43,6 +48,8 @@ class BridgeSettings:
     valve_rate_hz: float = 100.0
     valve_timeout_s: float = 0.1
     seed: int = 0
+    fault_injection: bool = False
+    """Obey `sopra/<robot>/sim/fault` requests (hw/sim/faults.py); for tests only."""
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.mocap_rate_hz <= 1000.0:
@@ -76,6 +83,9 @@ class SimBridge:
         self.applied_seq = 0
         self._last_seen: tuple[ValveCommand, int] | None = None
         self._stop = threading.Event()
+        self._keys = keys
+        self._fault_requests: queue.SimpleQueue[SimFault] = queue.SimpleQueue()
+        self.mocap_faults = MocapFaults()
 
     def stop(self) -> None:
         self._stop.set()
@@ -101,6 +111,13 @@ class SimBridge:
         """Serve until `stop()`: pace the plant, watchdog, publish frames and valve state."""
         self.link.start()
         try:
+            if self.settings.fault_injection:
+                self.link.subscribe(
+                    self._keys.sim_fault,
+                    decode_sim_fault,
+                    lambda fault, _arrival: self._fault_requests.put(fault),
+                )
+                _log.warning("fault injection on: obeying %s", self._keys.sim_fault)
             self._loop()
         finally:
             self.link.close()
@@ -125,7 +142,12 @@ class SimBridge:
                     next_mocap += mocap_period
                     if next_mocap < sim_t:
                         next_mocap = sim_t + mocap_period
-            for frame in self.mocap.due(time.time_ns()):
+            while not self._fault_requests.empty():
+                fault = self._fault_requests.get()
+                _log.warning("injected fault: %s", fault)
+                self.mocap_faults.apply(fault, time.monotonic_ns())
+            frames = self.mocap_faults.filter(self.mocap.due(time.time_ns()), time.monotonic_ns())
+            for frame in frames:
                 self.link.publish_mocap_frame(frame)
             if now >= next_valve:
                 self._publish_valve_state()

@@ -21,13 +21,14 @@ def test_default_robot_keys_match_design() -> None:
     assert k.alive_valves == "sopra/arm0/alive/valves"
     assert k.alive_mocap == "sopra/arm0/alive/mocap"
     assert k.alive_all == "sopra/arm0/alive/*"
+    assert k.sim_fault == "sopra/arm0/sim/fault"  # simulated bridge only
 
 
 def test_robot_id_goes_into_every_key() -> None:
     """Another robot id changes the namespace of every key, so robots never cross-talk."""
     a, b = Keys("arm0"), Keys("lab-arm_2")
     names = [p for p in dir(Keys) if isinstance(getattr(Keys, p), property)]
-    assert len(names) == 10
+    assert len(names) == 11
     for name in names:
         assert getattr(b, name).startswith("sopra/lab-arm_2")
         assert getattr(a, name) != getattr(b, name)

@@ -19,22 +19,28 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
-from control.controller import Controller
+from control.controller import Controller, Reference
 from control.description import RobotDescription, load_description
 from control.estimator import Estimator
 from control.model import Robot
 from hw.keys import Keys
 from hw.link import Link
-from hw.messages import ValveCommand, decode_valve_command
+from hw.messages import MocapBody, MocapFrame, ValveCommand, decode_valve_command
 from hw.session import ZenohSettings, open_session
+from hw.sim.config import PlantConfig
+from hw.sim.mocap import MocapSynth
+from hw.sim.plant import SimPlant
 from webapp.control_loop import ControlLoop
+from webapp.runtime import VALVES_LOST, Runtime, ServeSettings
 
 REPO = Path(__file__).resolve().parents[2]
 BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
@@ -327,3 +333,230 @@ def test_killed_bridge_makes_the_loop_safe_and_vent(
         assert age is not None and age > 0.5
 
     asyncio.run(main())
+
+
+# --- watchdogs, stepped by hand against a fake link (issue 7) ----------------------------------
+
+
+class FakeLink:
+    """The parts of `Link` the loop uses; frames are delivered by the test."""
+
+    def __init__(self) -> None:
+        self.latest_mocap: tuple[MocapFrame, int] | None = None
+        self.latest_valve_state = None
+        self.valves_alive = True
+        self.is_open = False  # events are not published
+        self.commands: list[ValveCommand] = []
+
+    def deliver(self, frame: MocapFrame, arrival_ns: int) -> None:
+        self.latest_mocap = (frame, arrival_ns)
+
+    def mocap_age_s(self, now_ns: int | None = None) -> float | None:
+        if self.latest_mocap is None or now_ns is None:
+            return None
+        return (now_ns - self.latest_mocap[1]) * 1e-9
+
+    def publish_valve_command(self, cmd: ValveCommand) -> None:
+        self.commands.append(cmd)
+
+    def publish_telemetry(self, state: object) -> None:
+        pass
+
+
+class Stepper:
+    """A ControlLoop on a fake clock: `tick()` advances 5 ms, optionally delivering a frame."""
+
+    def __init__(self, description: RobotDescription) -> None:
+        plant = SimPlant(description, PlantConfig.exact())
+        synth = MocapSynth(plant, plant.config, np.random.default_rng(0))
+        synth.capture(0)
+        self.bodies = synth.due(0)[0].bodies
+        self.now_ns = 10**12
+        self.frame_seq = 0
+        self.link = FakeLink()
+        self.loop = ControlLoop(
+            Controller(Robot(description)),
+            Estimator(description, rate_hz=RATE_HZ),
+            self.link,  # type: ignore[arg-type]
+            rate_hz=RATE_HZ,
+            clock_ns=lambda: self.now_ns,
+        )
+        self.refs: list[Reference] = []
+        step = self.loop.controller.step
+
+        def spy(q: object, q_dot: object, ref: Reference, *args: object, **kw: object) -> object:
+            self.refs.append(ref)
+            return step(q, q_dot, ref, *args, **kw)  # type: ignore[arg-type]
+
+        self.loop.controller.step = spy  # type: ignore[method-assign]
+
+    def frame(self, offset_m: float = 0.0, repeat: bool = False) -> None:
+        """Deliver a new frame now (or the last one again, same seq, if `repeat`)."""
+        if not repeat:
+            self.frame_seq += 1
+        bodies = [
+            MocapBody(
+                name=b.name,
+                position_m=[b.position_m[0] + offset_m, *b.position_m[1:]],
+                wxyz=b.wxyz,
+                valid=True,
+            )
+            for b in self.bodies
+        ]
+        frame = MocapFrame(seq=self.frame_seq, t_ns=self.frame_seq * 5_000_000, bodies=bodies)
+        self.link.deliver(frame, self.now_ns)
+
+    def tick(self, frame: bool = True, n: int = 1, **kw: object) -> None:
+        for _ in range(n):
+            self.now_ns += 5_000_000
+            if frame:
+                self.frame(**kw)  # type: ignore[arg-type]
+            self.loop.step(self.now_ns)
+
+    @property
+    def pressures(self) -> list[float]:
+        return self.link.commands[-1].pressure_pa
+
+
+@pytest.fixture
+def stepper(description: RobotDescription) -> Stepper:
+    s = Stepper(description)
+    s.tick(n=40)  # 200 ms of frames at 200 Hz: estimate, period measured, holding
+    assert s.loop.mode == "holding" and s.loop.faults == []
+    return s
+
+
+def test_one_dropped_frame_is_not_stale(stepper: Stepper) -> None:
+    """A gap of 2 frame periods (one frame lost) raises no fault; the controller runs on."""
+    calls = len(stepper.refs)
+    stepper.tick(frame=False)
+    stepper.tick(n=3)
+    assert stepper.loop.fault_log == deque()
+    assert len(stepper.refs) == calls + 4
+
+
+def test_stale_mocap_holds_the_last_pressures_and_clears(stepper: Stepper) -> None:
+    """No fresh frame for > 3 periods: the last commanded pressures are repeated, the
+    controller does not run, mode stays 'holding' with a fault; fresh frames clear it."""
+    held = stepper.pressures
+    calls = len(stepper.refs)
+    stepper.tick(frame=False, n=2)  # 10 ms: 2 periods
+    assert stepper.loop.faults == []
+    stepper.tick(frame=False, n=6)  # 40 ms
+    assert len(stepper.refs) == calls + 2
+    assert stepper.loop.mode == "holding"
+    assert stepper.loop.faults == ["mocap stale 40 ms: holding pressures"]
+    assert stepper.pressures == held
+    assert [c.pressure_pa for c in stepper.link.commands[-5:]] == [held] * 5
+    stepper.tick()
+    assert stepper.loop.faults == [] and stepper.loop.mode == "holding"
+    assert len(stepper.refs) == calls + 3
+    log = [(text, raised) for _, text, raised in stepper.loop.fault_log]
+    assert log == [
+        ("mocap stale 15 ms: holding pressures", True),
+        ("mocap stale 40 ms: holding pressures", False),
+    ]
+
+
+def test_frozen_frames_count_as_stale(stepper: Stepper) -> None:
+    """The same frame (same seq) arriving again and again is not fresh: hold, then safe."""
+    stepper.tick(n=8, repeat=True)  # 40 ms of repeats
+    assert stepper.loop.faults == ["mocap stale 40 ms: holding pressures"]
+    stepper.tick(n=100, repeat=True)
+    assert stepper.loop.mode == "safe"
+
+
+def test_stale_over_500_ms_latches_the_safe_state(stepper: Stepper) -> None:
+    """> 500 ms without fresh mocap: all channels vented and a latched fault that stays when
+    frames come back, until the latch is cleared."""
+    stepper.tick(frame=False, n=100)  # 500 ms: holding still
+    assert stepper.loop.mode == "holding" and any(p > 0 for p in stepper.pressures)
+    stepper.tick(frame=False)
+    assert stepper.loop.mode == "safe"
+    assert stepper.pressures == [0.0] * 8
+    fault = "mocap stale 505 ms: vented, latched until POST /api/reset"
+    assert stepper.loop.faults == [fault]
+    calls = len(stepper.refs)
+    stepper.tick(n=40)  # frames are back: still latched, still vented
+    assert stepper.loop.mode == "safe" and stepper.loop.faults == [fault]
+    assert stepper.pressures == [0.0] * 8
+    assert len(stepper.refs) == calls
+    assert stepper.loop.clear_latched() == [fault]
+    stepper.tick()
+    assert stepper.loop.mode == "holding" and stepper.loop.faults == []
+
+
+def runtime_of(stepper: Stepper, description: RobotDescription) -> Runtime:
+    """A Runtime (not started: no Zenoh) around the stepper's loop."""
+    runtime = Runtime(ServeSettings(), description)
+    runtime.control = stepper.loop
+    runtime.link = stepper.link  # type: ignore[assignment]
+    return runtime
+
+
+def test_rearm_holds_the_measured_pose_not_the_old_target(
+    stepper: Stepper, description: RobotDescription
+) -> None:
+    """After a latched fault, reset's first command is the controller holding the pose
+    measured now (the arm sagged 3 cm meanwhile), not a move toward the old target."""
+    runtime = runtime_of(stepper, description)
+    old_target = stepper.loop.estimator.estimate.p_world_tip + np.array([0.0, 0.0, 0.03])
+    stepper.loop.set_target(old_target)
+    stepper.tick(frame=False, n=110)
+    assert stepper.loop.mode == "safe" and stepper.loop.latched
+    stepper.tick(n=20, offset_m=0.03)  # frames back, the arm elsewhere: still vented
+    assert stepper.pressures == [0.0] * 8
+    calls = len(stepper.refs)
+    assert runtime.reset()
+    assert stepper.loop.latched == [] and not stepper.loop.estop
+    tip = stepper.loop.estimator.estimate.p_world_tip
+    stepper.loop.step(stepper.now_ns + 1_000_000)  # the next step, before any new frame
+    assert len(stepper.refs) == calls + 1
+    first = stepper.refs[-1]
+    np.testing.assert_array_equal(first.position_m, tip)
+    assert np.allclose(first.velocity_m_s, 0.0) and np.allclose(first.acceleration_m_s2, 0.0)
+    np.testing.assert_array_equal(stepper.loop.target_m, tip)
+    assert np.linalg.norm(tip - old_target) > 0.03
+    assert stepper.loop.mode == "holding" and any(p > 0 for p in stepper.pressures)
+    assert any("re-armed" in ev.detail for ev in runtime.events)
+
+
+def test_reset_is_refused_without_fresh_mocap(
+    stepper: Stepper, description: RobotDescription
+) -> None:
+    """Re-arm needs live frames: with mocap stale (or the valve bridge gone) reset refuses,
+    says why, and leaves the latch in place."""
+    runtime = runtime_of(stepper, description)
+    stepper.tick(frame=False, n=110)
+    assert not runtime.reset()
+    assert (runtime.rearm_blocker() or "").startswith("cannot re-arm: mocap is stale (newest")
+    assert stepper.loop.latched and stepper.loop.mode == "safe"
+    stepper.tick(n=5, repeat=True)  # frozen frames are not live either
+    assert not runtime.reset()
+    stepper.tick(n=5)
+    stepper.link.valves_alive = False
+    assert not runtime.reset()
+    assert runtime.rearm_blocker() == (
+        "cannot re-arm: the valve bridge is not connected (see GET /api/health)"
+    )
+    stepper.link.valves_alive = True
+    assert runtime.reset()
+
+
+def test_valve_bridge_loss_latches_the_safe_state(
+    stepper: Stepper, description: RobotDescription
+) -> None:
+    """Valve bridge liveliness lost: safe state with a latched 'valve bridge lost' fault,
+    kept when the bridge reappears, until reset."""
+    runtime = runtime_of(stepper, description)
+    runtime._on_alive("valves", False)
+    stepper.tick()
+    assert stepper.loop.mode == "safe" and stepper.pressures == [0.0] * 8
+    assert stepper.loop.faults == [VALVES_LOST]
+    assert VALVES_LOST.startswith("valve bridge lost")
+    runtime._on_alive("valves", True)
+    stepper.tick(n=5)
+    assert stepper.loop.faults == [VALVES_LOST]
+    assert runtime.reset()
+    stepper.tick()
+    assert stepper.loop.mode == "holding" and stepper.loop.faults == []

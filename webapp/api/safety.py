@@ -33,18 +33,24 @@ async def estop(runtime: RuntimeDep, control: ControlDep) -> SafetyPublic:
     dependencies=[OperatorDep],
     responses={
         **UNAUTHORIZED,
-        409: {"model": ErrorPublic, "description": "no measured pose to re-arm from"},
+        409: {
+            "model": ErrorPublic,
+            "description": "no fresh measured pose to re-arm from (or no valve bridge), or "
+            "another client holds the lease",
+        },
     },
 )
 async def reset(runtime: RuntimeDep, control: ControlDep) -> SafetyPublic:
-    """Re-arm from the measured state: hold the current tip (no jump to an old target)."""
+    """Re-arm from the measured state: hold the current tip (no jump to an old target), and
+    clear latched faults (mocap stale, valve bridge lost); 409 without fresh mocap."""
     if not runtime.reset():
         raise HTTPException(
             status.HTTP_409_CONFLICT,
-            "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge running? "
+            runtime.rearm_blocker()
+            or "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge running? "
             "see GET /api/health)",
         )
     deadline = time.monotonic() + REARM_WAIT_S
-    while control.mode == "estop" and time.monotonic() < deadline:
+    while control.mode in ("estop", "safe") and time.monotonic() < deadline:
         await asyncio.sleep(0.005)  # the next control step sets the new mode
     return SafetyPublic(mode=control.mode, detail="re-armed: holding the current pose")
