@@ -60,28 +60,49 @@ def cmd_urdf(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from control import load_robot
-    from webapp.bench import run_bench
+    from webapp.bench import PARTS, run_bench
 
+    if args.what == "soak":
+        return cmd_bench_soak(args)
     robot = load_robot(args.config)
     if args.seconds <= 0:
         raise UsageError("--seconds must be > 0")
-    result = run_bench(robot, loop_seconds=args.seconds, progress=_stderr)
+    only = tuple(args.only) if args.only else PARTS
+    result = run_bench(robot, loop_seconds=args.seconds, progress=_stderr, only=only)
     if args.json:
         print(json.dumps(result))
-    else:
+        return 0
+    print(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
+    if "model_update_us" in result:
         mu = result["model_update_us"]
-        print(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
         print(f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}")
+    if "fk_batch_per_s" in result:
         print(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
+    if "plant_realtime_factor" in result:
         print(f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process)")
+    if "zenoh_roundtrip_us" in result:
         rt = result["zenoh_roundtrip_us"]
         print(
             f"zenoh_roundtrip_us p50 {rt['p50']:8.1f}   p99 {rt['p99']:8.1f}   "
             f"(bare Zenoh p50 {rt['baseline_p50']:.1f}, p99 {rt['baseline_p99']:.1f}; "
             f"ratio {rt['ratio_p50']:.2f})"
         )
+    if "control_step_us" in result:
         cs = result["control_step_us"]
         print(f"control_step_us   p50 {cs['p50']:8.1f}   p99 {cs['p99']:8.1f}")
+    if "api_state" in result:
+        api = result["api_state"]
+        print(
+            f"api_state_rps     {api['rps']:,.0f} (GET /api/state, {api['connections']} "
+            f"keep-alive connections, {api['viewer_clients']} viewer clients; latency p50 "
+            f"{api['latency_ms_p50']:.1f} ms, p99 {api['latency_ms_p99']:.1f} ms; "
+            f"{api['errors']} errors)"
+        )
+        print(
+            f"  loop deadline misses: {api['miss_fraction_idle']:.2%} without the load, "
+            f"{api['miss_fraction_loaded']:.2%} with it ({api['miss_rise_pp']:+.2f} points)"
+        )
+    if "loop" in result:
         for key in ("loop", "loop_1khz"):
             lp = result[key]
             print(
@@ -92,6 +113,43 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"{lp['lateness_us']['p99']:.0f} µs; mocap→command p50 "
                 f"{lp['mocap_to_command_us']['p50']:.0f} µs"
             )
+    return 0
+
+
+def cmd_bench_soak(args: argparse.Namespace) -> int:
+    from webapp.bench_soak import bench_soak
+
+    if not args.minutes > 0:
+        raise UsageError("--minutes must be > 0")
+    interval = min(30.0, 60.0 * args.minutes / 4)
+    result = bench_soak(args.minutes, interval_s=interval, progress=_stderr)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    growth = result["rss_growth_mb_per_min"]
+    print(
+        f"soak {result['minutes']:g} min (sopra serve, simulated plant, 4 viewer clients, "
+        f"GET /api/state at 100 Hz, a target move every 3 s)"
+    )
+    print(
+        f"  memory {result['rss_mb_first']:.1f} → {result['rss_mb_last']:.1f} MB "
+        f"({growth:+.2f} MB/min)"
+        if growth is not None
+        else "  memory: too few rows"
+    )
+    print(f"  deadline misses {result['deadline_miss_fraction']:.3%} overall")
+    for key, label, unit in (
+        ("miss_fraction_trend", "misses per interval", ""),
+        ("mocap_to_command_us_p99_trend", "mocap→command p99", " µs"),
+        ("api_ms_p99_trend", "API latency p99", " ms"),
+    ):
+        trend = result[key]
+        if trend["first"] is not None:
+            print(
+                f"  {label}: first third {trend['first']:.4g}{unit}, last third "
+                f"{trend['last']:.4g}{unit}"
+            )
+    print(f"  request errors: {result['errors']}")
     return 0
 
 
@@ -154,6 +212,7 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
             valve_rate_hz=args.valve_rate,
             valve_timeout_s=args.valve_timeout,
             seed=args.seed,
+            fault_injection=args.fault_injection,
         )
         keys = Keys(args.robot)
     except ValueError as exc:
@@ -231,10 +290,12 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import asyncio
+
+    import uvloop
 
     from control.description import load_description
     from hw.keys import Keys
+    from webapp.access import check_origin, operator_token
     from webapp.runtime import ServeSettings
     from webapp.serve import ServeError, serve
 
@@ -250,8 +311,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
                 raise ValueError(f"--{name.replace('_', '-')} must be a port 1–65535, got {port}")
         if args.api_port == args.viser_port:
             raise ValueError("--api-port and --viser-port must differ")
+        origins = tuple(check_origin(o) for o in args.cors_origin or ())
+        access = operator_token(args.host, args.token)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if access.generated:
+        print(
+            f"sopra serve: --host {args.host} is not loopback, so commands need the operator "
+            f"token (generated, shown only now):\n  {access.token}\n"
+            f"  send it as `Authorization: Bearer <token>`; the e-stop never needs it",
+            flush=True,
+        )
     settings = ServeSettings(
         host=args.host,
         api_port=args.api_port,
@@ -263,10 +333,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         robot=args.robot,
         config_path=args.config,
         data_dir=args.data_dir,
-        token=args.token,
+        token=access.token,
+        cors_origins=origins,
     )
     try:
-        asyncio.run(serve(settings, description, say=lambda m: print(m, flush=True)))
+        # uvloop: the API's event loop costs about half the CPU per request of asyncio's.
+        uvloop.run(serve(settings, description, say=lambda m: print(m, flush=True)))
     except ServeError as exc:
         _stderr(f"sopra: error: {exc}")
         return 1
@@ -298,6 +370,98 @@ def cmd_experiment_payload(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment_tasks(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.tasks import format_report, run_tasks
+
+    description = load_description(args.config)
+    if args.runs < 1:
+        raise UsageError("--runs must be >= 1")
+    _stderr(f"pick tasks, {args.runs} runs each, through Zenoh in real time…")
+    result = run_tasks(description, runs=args.runs, seed=args.seed, progress=_stderr)
+    print(json.dumps(result) if args.json else format_report(result))
+    return 0
+
+
+def cmd_experiment_lateral(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.lateral import format_report, run_lateral
+
+    description = load_description(args.config)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+    result = run_lateral(description, out_dir=args.out, progress=_stderr)
+    print(json.dumps(result) if args.json else format_report(result))
+    return 0
+
+
+def cmd_experiment_all(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.report import run_all
+
+    description = load_description(args.config)
+    if args.runs is not None and args.runs < 1:
+        raise UsageError("--runs must be >= 1")
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = run_all(
+        description,
+        args.out,
+        quick=args.quick,
+        runs=args.runs,
+        seed=args.seed,
+        progress=_stderr,
+        config_path=str(args.config) if args.config else None,
+    )
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {result['report']}")
+    for name in result["errors"]:
+        _stderr(f"sopra: error: experiment {name} failed (see the report)")
+    return 1 if result["errors"] else 0
+
+
+def cmd_workspace(args: argparse.Namespace) -> int:
+    from control.description import load_description
+    from webapp.experiments.workspace import MIN_SAMPLES, format_report, run_workspace
+
+    description = load_description(args.config)
+    if args.samples < MIN_SAMPLES:
+        raise UsageError(f"--samples must be >= {MIN_SAMPLES}, got {args.samples}")
+    if args.workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn
+
+    bar = Progress(
+        TextColumn("sampling {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+    tasks: dict[str, TaskID] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total)
+        bar.update(tasks[stage], completed=done)
+
+    with bar:
+        result = run_workspace(
+            description,
+            args.samples,
+            segments=args.segments,
+            prismatic=not args.no_prismatic,
+            out_dir=args.out,
+            seed=args.seed,
+            workers=args.workers,
+            progress=progress,
+        )
+    print(json.dumps(result) if args.json else format_report(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sopra",
@@ -320,7 +484,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viser-port", type=int, default=8080, metavar="PORT", help="default 8080")
     p.add_argument("--no-sim", action="store_true", help="use real bridges, start no simulator")
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
-    p.add_argument("--token", default=None, help="operator token for mutating endpoints")
+    p.add_argument(
+        "--token",
+        default=None,
+        help="operator token for mutating endpoints (generated and printed when --host is "
+        "not loopback and none is given)",
+    )
+    p.add_argument(
+        "--cors-origin",
+        action="append",
+        metavar="ORIGIN",
+        help="browser origin allowed to call the API cross-origin, e.g. https://lab.example:8443 "
+        "(repeatable; none by default: no CORS headers)",
+    )
     p.add_argument(
         "--data-dir",
         type=Path,
@@ -343,15 +519,62 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_urdf)
 
-    p = sub.add_parser("bench", help="measure model and loop speed on this machine")
+    p = sub.add_parser(
+        "workspace",
+        help="workspace volume with and without the prismatic joint (paper: +116 %)",
+        description="Monte Carlo samples of the tip over the configurations the pressure limits "
+        "can hold against stiffness and gravity; volumes by voxel occupancy and by the paper's "
+        "fitted shells, with and without the prismatic joint, beside the paper's ×2.2.",
+    )
     _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument(
+        "--samples", type=int, default=200_000, metavar="N", help="per mode (default 200000)"
+    )
+    p.add_argument(
+        "--segments",
+        type=int,
+        choices=range(1, 5),
+        default=None,
+        metavar="K",
+        help="arm with K segments (1–4): the description's, then copies of its last",
+    )
+    p.add_argument("--no-prismatic", action="store_true", help="only the locked workspace")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="write x–z cross-sections (PNG)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    p.add_argument(
+        "--workers", type=int, default=1, metavar="N", help="threads checking samples (1)"
+    )
+    p.set_defaults(func=cmd_workspace)
+
+    p = sub.add_parser(
+        "bench",
+        help="measure model and loop speed on this machine",
+        description="Speed figures measured here and now. `sopra bench soak --minutes N` "
+        "instead runs the served system under steady use and reports memory, deadline misses "
+        "and latencies over time.",
+    )
+    _common(p)
+    p.add_argument("what", nargs="?", choices=["soak"], help="soak: the long-run test")
+    p.add_argument(
+        "--minutes", type=float, default=10.0, metavar="N", help="soak length (default 10)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument(
         "--seconds",
         type=float,
         default=10.0,
         metavar="S",
-        help="control loop run length at 500 Hz (1 kHz runs half of it; default 10)",
+        help="control loop run length at 500 Hz (1 kHz runs half of it), and each phase of "
+        "the API load (default 10)",
+    )
+    p.add_argument(
+        "--only",
+        action="append",
+        choices=["model", "fk", "plant", "zenoh", "control", "loop", "api"],
+        help="run only these parts (repeatable; default all)",
     )
     p.set_defaults(func=cmd_bench)
 
@@ -381,6 +604,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mocap-latency-s", type=float, default=None, metavar="S")
     p.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
     p.add_argument("--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip")
+    p.add_argument(
+        "--fault-injection",
+        action="store_true",
+        help="tests only: obey sopra/<robot>/sim/fault requests to drop, delay or freeze mocap "
+        "frames (hw/sim/faults.py)",
+    )
     p.set_defaults(func=cmd_bridge_sim)
 
     p = sub.add_parser(
@@ -430,6 +659,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="(unused; for `all`)")
     p.set_defaults(func=cmd_experiment_payload)
+
+    p = experiment_sub.add_parser(
+        "tasks",
+        help="the paper's pick tasks (table to table, roll to roll), with and without the joint",
+        description="Runs the paper's two pick tasks through the task runner the REST API uses, "
+        "against the simulated plant over Zenoh in real time; success is judged from the "
+        "object's pose in the plant. Each run varies the object's start by a few mm (seeded). "
+        "Then again with the prismatic joint locked contracted (expected to fail: unreachable).",
+    )
+    _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--runs", type=int, default=10, metavar="N", help="runs per task (10)")
+    p.add_argument("--seed", type=int, default=0, help="start-pose and noise seed (0)")
+    p.set_defaults(func=cmd_experiment_tasks)
+
+    p = experiment_sub.add_parser(
+        "lateral",
+        help="base motion while the tip tracks a circle, joint contracted and extended",
+        description="Tracks a horizontal tip circle with the prismatic joint locked fully "
+        "contracted and fully extended (lockstep simulation) and reports the stage's lateral "
+        "motion and the lateral load the shaft carries (the paper's lateral-stiffness figure).",
+    )
+    _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write lateral.png")
+    p.set_defaults(func=cmd_experiment_lateral)
+
+    p = experiment_sub.add_parser(
+        "all",
+        help="every experiment; writes DIR/report.md with its PNGs",
+        description="Runs workspace (if available), tracking, payload, pick tasks and lateral "
+        "and writes one Markdown report with each of the paper's numbers beside ours.",
+    )
+    _common(p)
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report directory")
+    p.add_argument("--runs", type=int, default=None, metavar="N", help="task runs (10; quick 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed (0)")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="reduced sizes (one tracking shape, one task run, fewer samples) for a smoke run",
+    )
+    p.set_defaults(func=cmd_experiment_all)
     return parser
 
 

@@ -39,9 +39,12 @@ from hw.messages import MocapFrame, TelemetryEvent, TelemetryState
 from hw.session import DEFAULT_ENDPOINT, ZenohSettings
 from hw.sim.scene import default_scene
 from webapp.control_loop import ControlLoop
+from webapp.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
+from webapp.recording import Recorder
 
 Array = NDArray[np.float64]
 ARM_BODIES = {"mount", "stage", "tip"}
+VALVES_LOST = "valve bridge lost: vented, latched until POST /api/reset"
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,14 @@ class ServeSettings:
     config_path: Path | None = None
     data_dir: Path = Path("sopra-data")
     token: str | None = None
+    """Operator token of mutating requests (None: none needed; see `webapp.access`)."""
     workspace_samples: int = 20000
+    cors_origins: tuple[str, ...] = ()
+    """Browser origins allowed to call the API cross-origin (none: no CORS headers)."""
+    lease_s: float = LEASE_S
+    """A control lease lapses this long after its last heartbeat [s]."""
+    implicit_lease_s: float = IMPLICIT_LEASE_S
+    """A lease taken by a command alone lapses this long after it [s]."""
 
 
 class UnreachableTargetError(Exception):
@@ -111,6 +121,11 @@ class Runtime:
         """The `TaskRunner` (set by the composition root)."""
         self.on_change: list[Callable[[str], None]] = []
         """Called on the loop thread after mode/target/prismatic changes (e.g. the viewer)."""
+        self.lease = ControlLease(settings.lease_s, settings.implicit_lease_s)
+        self.recorder = Recorder()
+        """Records commands, wire traffic and events (idle until the composition root
+        starts it)."""
+        """One commanding client at a time (REST and the viewer share it)."""
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -139,9 +154,9 @@ class Runtime:
                 self.keys,
                 self.description.n_channels,
                 asyncio.get_running_loop(),
-                on_alive=lambda name, alive: self.event(
-                    "link", f"{name} bridge {'appeared' if alive else 'lost'}"
-                ),
+                on_alive=self._on_alive,
+                on_mocap=lambda frame, _t: self.recorder.record("mocap/frame", frame),
+                on_valve_state=lambda state, _t: self.recorder.record("valves/state", state),
             )
             self.link.start()
             controller = Controller(self.robot)
@@ -149,6 +164,10 @@ class Runtime:
                 controller, Estimator(self.description), self.link, rate_hz=self.settings.rate_hz
             )
             self.control.on_telemetry = self._on_telemetry
+            self.control.on_command = lambda cmd: self.recorder.record("valves/cmd", cmd)
+            self.control.on_fault = lambda fault, raised: self.event(
+                "fault", fault if raised else f"cleared: {fault}"
+            )
         except BaseException as exc:
             ready.set_exception(exc)
             return
@@ -157,6 +176,12 @@ class Runtime:
             await self.control.run()
         finally:
             self.link.close()
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        """On the control thread: a bridge's liveliness changed; losing the valves latches."""
+        if name == "valves" and not alive and self.control is not None:
+            self.control.latch(VALVES_LOST)
+        self.event("link", f"{name} bridge {'appeared' if alive else 'lost'}")
 
     async def stop(self) -> None:
         if self.control is not None:
@@ -188,6 +213,7 @@ class Runtime:
         """On the control thread: a new snapshot, and the streams fed on the main loop."""
         frame = self.link.latest_mocap[0] if self.link and self.link.latest_mocap else None
         self.snapshot = Snapshot(state, frame)
+        self.recorder.record("telemetry/state", state)
         if self._streams and self.loop is not None:
             with contextlib.suppress(RuntimeError):  # the main loop is closing
                 self.loop.call_soon_threadsafe(self._fan_out, state)
@@ -215,6 +241,7 @@ class Runtime:
         ev = TelemetryEvent(t_ns=time.time_ns(), kind=kind, detail=detail, data=data)
         self.changed_ns = ev.t_ns
         self.events.append(ev)
+        self.recorder.record("telemetry/events", ev)
         if self.link is not None and self.link.is_open:
             with contextlib.suppress(Exception):  # events must not fail their caller
                 self.link.publish_event(ev)
@@ -269,6 +296,7 @@ class Runtime:
         """Hold the tip at a point; raises UnreachableTargetError when it cannot be reached."""
         control = self._require_control()
         p = np.asarray(position_m, dtype=float)
+        self.recorder.command("set_target", position_m=p.tolist(), check=check)
         if p.shape != (3,) or not np.isfinite(p).all():
             raise ValueError("position_m must be 3 finite numbers [m]")
         if check:
@@ -281,6 +309,7 @@ class Runtime:
         self.event("target", f"target set to {np.round(p, 4).tolist()} m")
 
     def set_prismatic(self, enabled: bool) -> None:
+        self.recorder.command("set_prismatic", enabled=enabled)
         control = self._require_control()
         with control.lock:
             est = control.estimator.estimate
@@ -298,6 +327,7 @@ class Runtime:
         )
 
     def set_gripper(self, closed: bool) -> None:
+        self.recorder.command("set_gripper", closed=closed)
         control = self._require_control()
         with control.lock:
             changed, control.gripper_closed = control.gripper_closed != closed, closed
@@ -306,6 +336,7 @@ class Runtime:
 
     def estop(self) -> None:
         """Latch the safe state at once (all channels vented until `reset`)."""
+        self.recorder.command("estop")
         control = self._require_control()
         with control.lock:
             latched, control.estop = not control.estop, True
@@ -314,14 +345,39 @@ class Runtime:
         if latched:
             self.event("fault", "e-stop latched: all channels vented")
 
-    def reset(self) -> bool:
-        """Re-arm from the measured state: hold the current tip (no jump to an old target)."""
+    def rearm_blocker(self) -> str | None:
+        """Why `reset` would refuse now (no fresh mocap, no valve bridge), None if it can."""
         control = self._require_control()
         with control.lock:
             est = control.estimator.estimate
-            if est is None:
+            age = control.frame_age_s(control.clock_ns())
+            if est is None or age is None:
+                return (
+                    "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
+                    "running? see GET /api/health)"
+                )
+            if age > control.hold_periods * control.frame_period_s():
+                return (
+                    f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
+                    "ago); re-arming needs live frames (see GET /api/health)"
+                )
+        if self.link is not None and not self.link.valves_alive:
+            return "cannot re-arm: the valve bridge is not connected (see GET /api/health)"
+        return None
+
+    def reset(self) -> bool:
+        """Re-arm from the measured state: hold the current tip (no jump to an old target),
+        clear the e-stop and latched faults. False (nothing changed) while `rearm_blocker`."""
+        self.recorder.command("reset")
+        control = self._require_control()
+        with control.lock:
+            if self.rearm_blocker() is not None:
                 return False
+            est = control.estimator.estimate
+            assert est is not None
             control.set_target(est.p_world_tip)
             control.estop = False
-        self.event("mode", "re-armed: holding the current pose")
+            cleared = control.clear_latched()
+        detail = "re-armed: holding the current pose"
+        self.event("mode", detail + (f" (cleared: {'; '.join(cleared)})" if cleared else ""))
         return True

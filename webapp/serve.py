@@ -1,7 +1,8 @@
 """`sopra serve`: the composition root. One asyncio process hosts the Zenoh link, the control
 loop and the task runner (`Runtime`), uvicorn with the REST API and the landing page; viser
 runs its own thread. By default `sopra bridge sim` runs as a child process, so the served path
-always crosses the same wire as real hardware.
+always crosses the same wire as real hardware. Under `--data-dir`: the recordings (MCAP,
+`webapp.recording`) and the task store (SQLite, `webapp.task_store`).
 
 SIGINT / SIGTERM: uvicorn stops accepting, the running task is interrupted (the arm holds),
 the viewer and the child stop, the Zenoh session closes; ports are free afterwards.
@@ -13,6 +14,7 @@ import asyncio
 import contextlib
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Callable
@@ -22,7 +24,9 @@ import uvicorn
 
 from control.description import RobotDescription
 from hw.session import SessionError
+from webapp.access import is_loopback
 from webapp.runtime import Runtime, ServeSettings
+from webapp.task_store import TaskStore
 from webapp.tasks import TaskRunner
 
 CHILD_STOP_S = 3.0
@@ -77,6 +81,22 @@ def check_port_free(host: str, port: int, flag: str) -> None:
             ) from None
 
 
+def open_data_dir(settings: ServeSettings, runtime: Runtime) -> TaskStore:
+    """Start recording into `<data-dir>/recordings/` and open `<data-dir>/tasks.sqlite3`."""
+    data_dir = settings.data_dir
+    try:
+        runtime.recorder.start(
+            data_dir / "recordings",
+            metadata={"robot": settings.robot, "rate_hz": str(settings.rate_hz)},
+        )
+        return TaskStore(data_dir / "tasks.sqlite3")
+    except (OSError, sqlite3.Error) as exc:
+        runtime.recorder.close()
+        raise ServeError(
+            f"cannot use the data directory {data_dir} ({exc}); choose another with --data-dir"
+        ) from None
+
+
 async def serve(
     settings: ServeSettings,
     description: RobotDescription,
@@ -86,13 +106,19 @@ async def serve(
     from webapp.api.app import close_streams, create_app
     from webapp.viewer.viewer import Viewer
 
+    if not settings.token and not is_loopback(settings.host):
+        raise ServeError(
+            f"--host {settings.host} is not a loopback address: an operator token is required "
+            "(--token, or let `sopra serve` generate one)"
+        )
     check_port_free(settings.host, settings.api_port, "--api-port")
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     runtime = Runtime(settings, description)
-    runner = TaskRunner(runtime)
+    store = open_data_dir(settings, runtime)
+    runner = TaskRunner(runtime, store)
     runtime.tasks = runner
     viewer: Viewer | None = None
     child: subprocess.Popen[bytes] | None = None
@@ -131,6 +157,9 @@ async def serve(
         say(f"  3D view   http://{host}:{viewer.port}/")
         say(f"  API       http://{host}:{settings.api_port}/   (docs: /docs)")
         say(f"  Zenoh     listening on {', '.join(settings.zenoh_listen) or 'nothing'}")
+        say(f"  Data      {settings.data_dir}/ (recordings/*.mcap, tasks.sqlite3)")
+        token = "operator token required for commands" if settings.token else "no token (loopback)"
+        say(f"  Access    {token}; one commanding client at a time (GET /api/lease)")
         say("  Ctrl-C stops everything.")
         stop_wait = asyncio.create_task(stop.wait())
         await asyncio.wait({stop_wait, api_task}, return_when=asyncio.FIRST_COMPLETED)
@@ -149,6 +178,8 @@ async def serve(
         if viewer is not None:
             viewer.stop()
         await runtime.stop()
+        await loop.run_in_executor(None, runtime.recorder.close)
+        store.close()
         await loop.run_in_executor(None, stop_child, child)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)

@@ -4,12 +4,20 @@ Tasks: the paper's trajectories (helix, circle, line) and pick-and-place (approa
 descend with the prismatic joint, close the gripper, lift, carry, place, release, retreat).
 Every waypoint is checked for reachability before the arm moves toward it; an unreachable
 one fails the task with the planner's reason. Cancelling holds the arm where it is. An
-e-stop or the safe state during a task fails it with that reason.
+e-stop, or the safe state without a latched fault, fails the task with that reason.
+
+A latched fault (valve bridge lost, mocap stale > 500 ms; the arm is vented) pauses the
+running task instead: its status stays `running`, its `progress` reads "paused: <fault>
+(POST /api/reset resumes)". After the operator re-arms, the step it was in starts over from
+the measured pose (a move re-plans from the current tip; a trajectory is tracked again from
+its start; a wait goes on). An e-stop while paused, or no re-arm within `PAUSE_TIMEOUT_S`,
+fails it saying so.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 import uuid
@@ -21,12 +29,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.trajectories import PAPER_SHAPES, PointToPoint, Trajectory
+from webapp.recording import as_client
 from webapp.runtime import Runtime
+from webapp.task_store import RESTART_REASON, TaskStore
 
 Array = NDArray[np.float64]
 APPROACH_M = 0.04
 """Height above the grasp and place points from which the arm descends [m]."""
 DEFAULT_OBJECT_HEIGHT_M = 0.03
+PAUSE_TIMEOUT_S = 300.0
+"""A task paused by a latched fault fails when nobody re-arms within this time [s]."""
 
 
 class TaskStatus(StrEnum):
@@ -43,6 +55,10 @@ FINAL = {TaskStatus.succeeded, TaskStatus.failed, TaskStatus.cancelled, TaskStat
 
 class TaskFailedError(Exception):
     """A task cannot go on; the message says why."""
+
+
+class _ResumedError(Exception):
+    """The arm was re-armed after a pause: the current step starts over from the measured pose."""
 
 
 @dataclass
@@ -62,17 +78,65 @@ class Task:
 
 
 class TaskRunner:
-    """Runs tasks in submission order; `run()` is a long-lived task on the loop."""
+    """Runs tasks in submission order; `run()` is a long-lived task on the loop.
 
-    def __init__(self, runtime: Runtime) -> None:
+    With a `store`, every task is saved when submitted and on every status change, and the
+    tasks of earlier server runs are listed too: those left queued or running are marked
+    `interrupted` ("server restarted") and never resumed."""
+
+    def __init__(self, runtime: Runtime, store: TaskStore | None = None) -> None:
         self.runtime = runtime
+        self.store = store
         self.tasks: dict[str, Task] = {}
         self._queue: asyncio.Queue[str] = asyncio.Queue()
         self._current: tuple[Task, asyncio.Task[None]] | None = None
+        if store is not None:
+            interrupted = store.interrupt_unfinished()
+            for row in store.load():
+                self.tasks[row.id] = Task(
+                    kind=row.kind,
+                    spec=row.spec,
+                    id=row.id,
+                    status=TaskStatus(row.status),
+                    created_ns=row.created_ns,
+                    started_ns=row.started_ns,
+                    finished_ns=row.finished_ns,
+                    error=row.error,
+                    progress=row.progress,
+                    result=row.result,
+                )
+            for task_id in interrupted:
+                detail = f"task {task_id} interrupted: {RESTART_REASON}"
+                self.runtime.event("task", detail, id=task_id, status="interrupted")
+
+    def _save(self, task: Task) -> None:
+        """Persist `task` (raises on a storage error: the caller decides)."""
+        if self.store is not None:
+            self.store.save(
+                id=task.id,
+                kind=task.kind,
+                spec=task.spec,
+                status=task.status.value,
+                created_ns=task.created_ns,
+                started_ns=task.started_ns,
+                finished_ns=task.finished_ns,
+                error=task.error,
+                progress=task.progress,
+                result=task.result,
+            )
+
+    def _save_transition(self, task: Task) -> None:
+        try:
+            self._save(task)
+        except Exception as exc:  # the arm must not stop over a full disk
+            self.runtime.event("error", f"task {task.id} not stored: {exc}", id=task.id)
 
     # --- API -------------------------------------------------------------------------------
     def submit(self, kind: str, spec: dict[str, Any]) -> Task:
+        """Queue a task; it is stored (with a store) before this returns."""
+        self.runtime.recorder.command("task_submit", kind=kind, spec=spec)
         task = Task(kind=kind, spec=spec)
+        self._save(task)
         self.tasks[task.id] = task
         self._queue.put_nowait(task.id)
         self.runtime.event("task", f"task {task.id} ({kind}) queued", id=task.id)
@@ -80,6 +144,7 @@ class TaskRunner:
 
     def cancel(self, task_id: str) -> Task:
         """Cancel a queued or running task (KeyError for an unknown id)."""
+        self.runtime.recorder.command("task_cancel", id=task_id)
         task = self.tasks[task_id]
         if task.status == TaskStatus.queued:
             self._finish(task, TaskStatus.cancelled, "cancelled before it started")
@@ -99,8 +164,10 @@ class TaskRunner:
             task.status = TaskStatus.running
             task.started_ns = time.time_ns()
             task.progress = "starting"
+            self._save_transition(task)
             self.runtime.event("task", f"task {task.id} running", id=task.id)
-            job = asyncio.create_task(self._execute(task))
+            with as_client(f"task {task.id}"):  # its commands are attributed to it
+                job = asyncio.create_task(self._execute(task))
             self._current = (task, job)
             try:
                 await job
@@ -126,6 +193,7 @@ class TaskRunner:
         task.error = error
         task.finished_ns = time.time_ns()
         task.progress = status.value
+        self._save_transition(task)
         detail = f"task {task.id} {status.value}" + (f": {error}" if error else "")
         self.runtime.event("task", detail, id=task.id, status=status.value)
 
@@ -152,6 +220,29 @@ class TaskRunner:
             reason = "; ".join(control.faults) or "safe state"
             raise TaskFailedError(f"the arm went to the safe state ({reason})")
 
+    async def _checkpoint(self) -> None:
+        """`_check_running`, except that a latched fault pauses until re-arm (then raises
+        _ResumedError) instead of failing."""
+        control = self.runtime.control
+        assert control is not None
+        if not control.latched or control.estop or self._current is None:
+            self._check_running()
+            return
+        task = self._current[0]
+        reason = "; ".join(control.latched)
+        before, task.progress = task.progress, f"paused: {reason} (POST /api/reset resumes)"
+        self.runtime.event("task", f"task {task.id} paused: {reason}", id=task.id)
+        t0 = time.monotonic()
+        while control.latched or control.mode == "safe":
+            if control.estop:
+                raise TaskFailedError(f"e-stop latched while paused ({reason})")
+            if time.monotonic() - t0 > PAUSE_TIMEOUT_S:
+                raise TaskFailedError(f"paused {PAUSE_TIMEOUT_S:.0f} s, not re-armed ({reason})")
+            await asyncio.sleep(0.02)
+        task.progress = before
+        self.runtime.event("task", f"task {task.id} resumed: {before}", id=task.id)
+        raise _ResumedError
+
     def _tip(self) -> Array:
         control = self.runtime.control
         assert control is not None
@@ -176,12 +267,19 @@ class TaskRunner:
         errors = []
         while time.monotonic() - t0 < trajectory.duration_s:
             await asyncio.sleep(0.02)
-            self._check_running()
+            await self._checkpoint()
             ref = trajectory.sample(time.monotonic() - t0).position_m
             errors.append(float(np.linalg.norm(ref - self._tip())))
         return errors
 
     async def _move(self, task: Task, target: Array, what: str, settle_s: float = 0.6) -> None:
+        while True:
+            try:
+                return await self._move_once(task, target, what, settle_s)
+            except _ResumedError:
+                continue  # re-armed after a pause: re-plan from the measured tip
+
+    async def _move_once(self, task: Task, target: Array, what: str, settle_s: float) -> None:
         await self._require_reachable(target, what)
         task.progress = what
         move = PointToPoint.between(self._tip(), target, speed_m_s=0.05)
@@ -194,13 +292,14 @@ class TaskRunner:
             np.linalg.norm(self._tip() - target) > 0.004 and time.monotonic() - t0 < 3.0
         ):
             await asyncio.sleep(0.02)
-            self._check_running()
+            await self._checkpoint()
 
     async def _wait(self, seconds: float) -> None:
         t0 = time.monotonic()
         while time.monotonic() - t0 < seconds:
             await asyncio.sleep(0.02)
-            self._check_running()
+            with contextlib.suppress(_ResumedError):  # re-armed: holding, wait on
+                await self._checkpoint()
 
     # --- tasks -----------------------------------------------------------------------------
     async def _trajectory(self, task: Task) -> None:
@@ -209,9 +308,14 @@ class TaskRunner:
         points = traj.positions(30)
         for p in points:
             await self._require_reachable(p, f"{shape} point")
-        await self._move(task, traj.sample(0.0).position_m, f"moving to the {shape}'s start")
-        task.progress = f"tracking the {shape}"
-        errors = await self._play(task, traj)
+        while True:
+            await self._move(task, traj.sample(0.0).position_m, f"moving to the {shape}'s start")
+            task.progress = f"tracking the {shape}"
+            try:
+                errors = await self._play(task, traj)
+                break
+            except _ResumedError:
+                continue  # re-armed after a pause: back to the start, track it again
         task.result = {
             "mean_tip_error_m": float(np.mean(errors)) if errors else math.nan,
             "max_tip_error_m": float(np.max(errors)) if errors else math.nan,

@@ -14,6 +14,7 @@ from importlib import metadata
 from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, HTTPException
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -22,6 +23,7 @@ from webapp.api import (
     errors,
     gripper,
     health,
+    lease,
     prismatic,
     safety,
     scene,
@@ -31,6 +33,8 @@ from webapp.api import (
     telemetry,
     workspace,
 )
+from webapp.api.deps import CLIENT_HEADER
+from webapp.api.recording import RecordRequests
 from webapp.api.workspace_cache import WorkspaceCache
 from webapp.runtime import Runtime
 from webapp.tasks import TaskRunner
@@ -39,14 +43,29 @@ STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 """The repository's `static/` (landing page, meshes)."""
 MAX_BODY_BYTES = 64 * 1024
 """Largest request body accepted; every request here is a few hundred bytes."""
-ROUTERS = (health, config, state, scene, target, prismatic, gripper, workspace, tasks, safety)
+ROUTERS = (
+    health,
+    config,
+    state,
+    scene,
+    target,
+    prismatic,
+    gripper,
+    workspace,
+    tasks,
+    safety,
+    lease,
+)
 DESCRIPTION = """\
 REST API of **sopra-teleop**, the teleoperation server of the SoPrA soft arm on its soft
 prismatic base. SI units everywhere (m, Pa, s, rad); world frame z up, origin at the mount.
 
 Errors are JSON `{"detail": "..."}`; validation errors (422) add `errors`, one per field.
-With `sopra serve --token`, mutating requests need `Authorization: Bearer <token>`
-(the e-stop never does).
+Access: with an operator token (`sopra serve --token`, or generated and printed at
+start-up whenever `--host` is not a loopback address), mutating requests need
+`Authorization: Bearer <token>` (401 without, 403 wrong); reading stays open, and the
+e-stop never needs a token. One client commands at a time: the control lease
+(`/api/lease`); name your client with the `X-Sopra-Client` header on every command.
 """
 
 
@@ -90,6 +109,15 @@ def create_app(
     app.state.streams_closing = asyncio.Event()
     app.state.loop_summary = state.LoopSummaryCache()
     errors.install(app, MAX_BODY_BYTES)
+    app.add_middleware(RecordRequests, recorder=runtime.recorder)
+    origins = list(runtime.settings.cors_origins)
+    if origins:  # added last, so outermost: error responses carry the headers too
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=origins,
+            allow_methods=["GET", "POST", "PUT", "DELETE"],
+            allow_headers=["Authorization", "Content-Type", CLIENT_HEADER],
+        )
 
     api = APIRouter(prefix="/api")
     for module in ROUTERS:

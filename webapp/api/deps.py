@@ -1,5 +1,6 @@
 """Dependencies of the routers: the runtime, the task runner, the workspace cache, the
-operator token, and the rules every command shares (e-stop, a task owning the arm).
+operator token, the control lease, and the rules every command shares (e-stop, a task
+owning the arm).
 
 All are `async`, like every handler: FastAPI runs plain `def` ones on a worker thread, and
 runtime state is only touched on the loop thread.
@@ -10,11 +11,12 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import Depends, Header, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from webapp.api.workspace_cache import WorkspaceCache
 from webapp.control_loop import ControlLoop
+from webapp.lease import LeaseHeldError
 from webapp.runtime import Runtime
 from webapp.tasks import Task, TaskRunner, TaskStatus
 
@@ -48,26 +50,75 @@ async def get_control(runtime: RuntimeDep) -> ControlLoop:
 ControlDep = Annotated[ControlLoop, Depends(get_control)]
 
 _bearer = HTTPBearer(auto_error=False, description="the token `sopra serve --token` was given")
+CLIENT_HEADER = "X-Sopra-Client"
+"""Header naming a REST client for the control lease (`webapp.lease`)."""
 
 
-async def require_operator(
+async def require_token(
     runtime: RuntimeDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    """With `--token`, mutating requests must carry `Authorization: Bearer <token>`."""
+    """With a token (`--token`, or any non-loopback `--host`), mutating requests must carry
+    `Authorization: Bearer <token>`: 401 without it, 403 with a wrong one."""
     token = runtime.settings.token
     if not token:
         return
-    given = credentials.credentials if credentials is not None else ""
-    if not hmac.compare_digest(given.encode(), token.encode()):
+    if credentials is None or not credentials.credentials:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "this server needs the operator token: send `Authorization: Bearer <token>` "
-            "(the value given to `sopra serve --token`)"
-            if not given
-            else "wrong operator token",
+            "(the value given to `sopra serve --token`, or printed when it started)",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    if not hmac.compare_digest(credentials.credentials.encode(), token.encode()):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong operator token")
+
+
+TokenDep = Depends(require_token)
+
+
+async def client_id(
+    request: Request,
+    client: Annotated[
+        str | None,
+        Header(
+            alias=CLIENT_HEADER,
+            min_length=1,
+            max_length=64,
+            pattern=r"^[A-Za-z0-9._:@/+-]+$",
+            description="who is commanding, for the control lease (see `/api/lease`); "
+            "without it the client is `anonymous@<its address>`",
+        ),
+    ] = None,
+) -> str:
+    """The lease's id of the client sending this request."""
+    if client:
+        return client
+    host = request.client.host if request.client is not None else "unknown"
+    return f"anonymous@{host}"
+
+
+ClientDep = Annotated[str, Depends(client_id)]
+
+
+def lease_conflict(exc: LeaseHeldError) -> HTTPException:
+    """409 naming the holder of the control lease."""
+    return HTTPException(
+        status.HTTP_409_CONFLICT,
+        f"{exc}: wait for it to lapse, or ask its holder to DELETE /api/lease "
+        f"(identify yourself with the {CLIENT_HEADER} header; GET /api/lease shows the holder)",
+    )
+
+
+async def require_operator(
+    runtime: RuntimeDep, client: ClientDep, _token: Annotated[None, TokenDep]
+) -> None:
+    """A command: the operator token (if any), then the control lease (409 while another
+    client holds it; a free lease is taken implicitly for a moment)."""
+    try:
+        runtime.lease.use(client)
+    except LeaseHeldError as exc:
+        raise lease_conflict(exc) from None
 
 
 OperatorDep = Depends(require_operator)

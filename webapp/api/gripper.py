@@ -17,7 +17,10 @@ router = APIRouter(tags=["gripper"])
     responses={
         **INVALID,
         **UNAUTHORIZED,
-        409: {"model": ErrorPublic, "description": "a task owns the arm"},
+        409: {
+            "model": ErrorPublic,
+            "description": "a task owns the arm, or another client holds the lease",
+        },
     },
 )
 async def put_gripper(

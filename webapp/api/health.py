@@ -18,10 +18,13 @@ async def health(runtime: RuntimeDep, control: ControlDep) -> HealthPublic:
     link = runtime.link
     now = time.monotonic_ns()
     measured = link.latest_valve_state if link is not None else None
+    age = control.frame_age_s(now)  # of fresh frames: a frozen mocap source shows as stale
+    if age is None and link is not None:
+        age = link.mocap_age_s(now)
     return HealthPublic(
         valves_alive=bool(link and link.valves_alive),
         mocap_alive=bool(link and link.mocap_alive),
-        mocap_age_s=link.mocap_age_s(now) if link is not None else None,
+        mocap_age_s=age,
         valve_state_age_s=(now - measured[1]) * 1e-9 if measured else None,
         mode=control.mode,
         faults=list(control.faults),

@@ -26,7 +26,10 @@ def _public(control: ControlLoop) -> PrismaticPublic:
     responses={
         **INVALID,
         **UNAUTHORIZED,
-        409: {"model": ErrorPublic, "description": "a task owns the arm"},
+        409: {
+            "model": ErrorPublic,
+            "description": "a task owns the arm, or another client holds the lease",
+        },
     },
 )
 async def put_prismatic(

@@ -79,7 +79,8 @@ INVALID: dict[int | str, dict[str, Any]] = {
     422: {"model": ValidationErrorPublic, "description": "invalid request (each field named)"}
 }
 UNAUTHORIZED: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorPublic, "description": "operator token missing or wrong (`--token`)"}
+    401: {"model": ErrorPublic, "description": "operator token missing (`--token`)"},
+    403: {"model": ErrorPublic, "description": "operator token wrong"},
 }
 
 # --- health, config, state, scene ------------------------------------------------------------
@@ -187,6 +188,40 @@ class SafetyPublic(BaseModel):
 
     mode: str
     detail: str
+
+
+# --- control lease ---------------------------------------------------------------------------
+
+ClientId = Annotated[
+    str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._:@/+-]+$", strict=True)
+]
+"""A client's id for the control lease (letters, digits and `._:@/+-`)."""
+
+
+class LeaseAcquire(RequestBody):
+    """`POST /api/lease`: take or renew the control lease."""
+
+    client: ClientId
+    """Your id; send it as `X-Sopra-Client` with every command."""
+    label: Annotated[str, Field(max_length=80, strict=True)] | None = None
+    """Shown to other operators (who you are, e.g. "alice's pick script")."""
+
+
+class LeasePublic(BaseModel):
+    """Who holds the control lease (`held` false: anyone may command)."""
+
+    held: bool
+    client: str | None = None
+    label: str | None = None
+    lease_id: str | None = None
+    since_ns: int | None = None
+    """Wall time the lease was taken [ns]."""
+    expires_in_s: float | None = None
+    """Time until it lapses without a heartbeat or command [s]."""
+    implicit: bool | None = None
+    """Taken by a command alone (no `POST /api/lease`)."""
+    lease_s: float
+    """Lifetime of a lease after its last heartbeat on this server [s]."""
 
 
 # --- workspace -------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ router = APIRouter(tags=["target"])
         409: {
             "model": ErrorPublic,
             "description": "unreachable in the current mode (the planner's reason), "
-            "e-stop latched, or a task owns the arm",
+            "e-stop latched, a task owns the arm, or another client holds the lease",
         },
     },
 )

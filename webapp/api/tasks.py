@@ -8,6 +8,7 @@ and an unreachable waypoint fails the task with the planner's reason.
 from __future__ import annotations
 
 import asyncio
+import sqlite3
 import time
 from typing import Annotated, Any
 
@@ -63,7 +64,7 @@ def _get(runner: TaskRunner, task_id: str) -> Task:
     if task is None:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,
-            f"no task with id {task_id!r} (GET /api/tasks lists the tasks of this server run)",
+            f"no task with id {task_id!r} (GET /api/tasks lists the known tasks)",
         )
     return task
 
@@ -76,7 +77,11 @@ def _get(runner: TaskRunner, task_id: str) -> Task:
     responses={
         **INVALID,
         **UNAUTHORIZED,
-        409: {"model": ErrorPublic, "description": "e-stop latched"},
+        409: {
+            "model": ErrorPublic,
+            "description": "e-stop latched, or another client holds the lease",
+        },
+        503: {"model": ErrorPublic, "description": "the task store cannot be written"},
     },
 )
 async def create_task(
@@ -85,7 +90,14 @@ async def create_task(
     """Queue a trajectory (`shape`, optional `params` overriding its geometry and timing)
     or a pick-and-place (`pick_m`: the object's bottom centre, `place_m`: where it goes)."""
     kind, spec = _spec(body)
-    task = runner.submit(kind, spec)
+    try:
+        task = runner.submit(kind, spec)  # stored before the 202
+    except sqlite3.Error as exc:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the task could not be stored ({exc}); nothing was queued: check the data "
+            "directory (sopra serve --data-dir) and retry",
+        ) from None
     response.headers["Location"] = f"/api/tasks/{task.id}"
     return task_public(task)
 
@@ -94,7 +106,8 @@ async def create_task(
 async def list_tasks(
     runner: RunnerDep, status_: Annotated[TaskStatusName | None, Query(alias="status")] = None
 ) -> TaskListPublic:
-    """All tasks of this server run, oldest first (optionally only those in one status)."""
+    """All tasks, oldest first, with those stored by earlier server runs (a task a restart
+    cut short is `interrupted`); optionally only those in one status."""
     tasks = [t for t in runner.list() if status_ is None or t.status.value == status_]
     return TaskListPublic(tasks=[task_public(t) for t in tasks])
 
@@ -111,7 +124,10 @@ async def get_task(task_id: str, runner: RunnerDep) -> TaskPublic:
     responses={
         **_NOT_FOUND,
         **UNAUTHORIZED,
-        409: {"model": ErrorPublic, "description": "the task has already finished"},
+        409: {
+            "model": ErrorPublic,
+            "description": "the task has already finished, or another client holds the lease",
+        },
     },
 )
 async def cancel_task(task_id: str, runner: RunnerDep) -> TaskPublic:

@@ -20,9 +20,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from webapp.recording import as_client
 from webapp.runtime import Runtime
 
 log = logging.getLogger(__name__)
+VIEWER_CLIENT = "viewer"
+"""The recorder's label of commands from the 3D view."""
 
 
 class Commands:
@@ -61,7 +64,8 @@ class Commands:
 
         def job() -> None:
             try:
-                fn(*args)
+                with as_client(VIEWER_CLIENT):
+                    fn(*args)
             finally:
                 self._end(key)
 
@@ -84,10 +88,14 @@ class Commands:
         if loop is None or loop.is_closed():
             return False
         self._begin("target")
+        target = np.array(position_m, dtype=float)
+
+        async def labelled() -> None:
+            with as_client(VIEWER_CLIENT):
+                await self.runtime.set_target(target)
+
         try:
-            future = asyncio.run_coroutine_threadsafe(
-                self.runtime.set_target(np.array(position_m, dtype=float)), loop
-            )
+            future = asyncio.run_coroutine_threadsafe(labelled(), loop)
         except RuntimeError as exc:
             self._end("target")
             log.warning("viewer target request dropped: %s", exc)

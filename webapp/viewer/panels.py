@@ -30,9 +30,9 @@ TRAJECTORIES = ("helix", "circle", "line")
 class PanelActions(Protocol):
     """What the panel's widgets ask for (called on viser's threads)."""
 
-    def on_prismatic(self, enabled: bool) -> None: ...
+    def on_prismatic(self, enabled: bool, client: viser.ClientHandle | None) -> None: ...
     def on_estop(self) -> None: ...
-    def on_reset(self) -> None: ...
+    def on_reset(self, client: viser.ClientHandle | None) -> None: ...
     def on_trajectory(self, shape: str, client: viser.ClientHandle | None) -> None: ...
     def on_pick_place(self, client: viser.ClientHandle | None) -> None: ...
     def on_workspace(self, choice: str) -> None: ...
@@ -111,14 +111,14 @@ class Panels:
             actions.on_estop()
 
         @self.reset.on_click
-        async def _(_: viser.GuiEvent) -> None:
-            actions.on_reset()
+        async def _(event: viser.GuiEvent) -> None:
+            actions.on_reset(event.client)
 
         @self.prismatic.on_update
         def _(event: viser.GuiEvent) -> None:
             if event.client_id is None:
                 return  # the viewer synced the box from telemetry: not a request
-            actions.on_prismatic(bool(self.prismatic.value))
+            actions.on_prismatic(bool(self.prismatic.value), event.client)
 
         @self.workspace.on_update
         def _(_: viser.GuiEvent) -> None:

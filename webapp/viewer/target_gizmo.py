@@ -7,6 +7,10 @@ flight at a time), "end" always sends the final position. A refused final positi
 reachable in the current mode) snaps the gizmo back to the current target and tells the
 dragging client why; a refused intermediate one is only reported. While anyone drags, or a
 request is on its way, the gizmo is left alone; otherwise it is put at the telemetry target.
+
+Every drag is a command under the control lease (`permit`, see `viewer_access`): a drag
+the lease refuses at its start is ignored to its end, snaps back at once, and the dragging
+client is told who holds the lease.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -46,11 +51,17 @@ class TargetGizmo:
     """The target gizmo on one server, shared by all clients (server-scoped handle)."""
 
     def __init__(
-        self, server: viser.ViserServer, commands: Commands, throttle_s: float = 0.1
+        self,
+        server: viser.ViserServer,
+        commands: Commands,
+        throttle_s: float = 0.1,
+        permit: Callable[[viser.ClientHandle | None], str | None] | None = None,
     ) -> None:
         self.server = server
         self.commands = commands
         self.throttle_s = throttle_s
+        self.permit = permit
+        """Whether a client may command now: None, or why not (the control lease)."""
         self.handle = server.scene.add_transform_controls(
             GIZMO_NAME,
             scale=0.07,
@@ -66,6 +77,8 @@ class TargetGizmo:
         self.handle.on_update(self._on_update)
         self._lock = threading.Lock()
         self._dragging: set[int] = set()
+        self._refused: dict[int, str] = {}
+        """Clients whose current drag was refused, and why (ignored until its end)."""
         self._last_sent_s = 0.0
         self.results: queue.SimpleQueue[TargetResult] = queue.SimpleQueue()
         self.status = ""
@@ -82,8 +95,23 @@ class TargetGizmo:
         client_id = event.client_id
         position = np.array(event.target.position, dtype=float)
         if event.phase == "start":
+            refusal = self.permit(event.client) if self.permit is not None else None
             with self._lock:
-                self._dragging.add(client_id)
+                if refusal is None:
+                    self._refused.pop(client_id, None)
+                    self._dragging.add(client_id)
+                else:
+                    self._refused[client_id] = refusal
+            if refusal is not None:
+                self.results.put(TargetResult(position, True, refusal, event.client))
+            return
+        with self._lock:
+            refused = self._refused.get(client_id)
+            if refused is not None and event.phase == "end":
+                del self._refused[client_id]
+        if refused is not None:
+            if event.phase == "end":  # back to the target, without a second notification
+                self.results.put(TargetResult(position, True, refused, None))
             return
         if event.phase == "end":
             with self._lock:
@@ -98,6 +126,10 @@ class TargetGizmo:
     def _send(self, position: Array, final: bool, client: viser.ClientHandle | None) -> None:
         if position.shape != (3,) or not np.isfinite(position).all():
             self.results.put(TargetResult(position, final, "not a finite position", client))
+            return
+        refusal = self.permit(client) if self.permit is not None else None  # the heartbeat
+        if refusal is not None:
+            self.results.put(TargetResult(position, final, refusal, client))
             return
 
         def done(future: concurrent.futures.Future[None]) -> None:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import viser
+import viser._messages as viser_messages
 
 from control.model import Robot
 from hw.messages import TelemetryState
@@ -34,6 +35,7 @@ from webapp.viewer.pick_plan import ReachChecker, plan_pick_place
 from webapp.viewer.status import status_markdown
 from webapp.viewer.target_gizmo import TargetGizmo
 from webapp.viewer.traces import TraceView, active_trajectory
+from webapp.viewer.viewer_access import ViewerAccess, notify
 from webapp.viewer.workspace_view import WorkspaceView
 
 log = logging.getLogger(__name__)
@@ -100,6 +102,12 @@ class Viewer:
 
     def _build(self, server: viser.ViserServer) -> None:
         server.gui.configure_theme(control_width="medium", show_share_button=False)
+        # A share URL is a public tunnel past every access rule: hiding the button is not
+        # enough, a browser can still send the request, so viser's handler goes too.
+        for message in (viser_messages.ShareUrlRequest, viser_messages.ShareUrlDisconnect):
+            with contextlib.suppress(AssertionError, KeyError):
+                server._websock_server.unregister_handler(message)
+        self.access = ViewerAccess(server, self.runtime)
         server.gui.set_panel_label(f"SoPrA · {self.runtime.settings.robot}")
         server.scene.set_up_direction("+z")
         server.scene.configure_environment_map("city", environment_intensity=0.6)
@@ -114,7 +122,7 @@ class Viewer:
         self.arm = ArmView(server, description)
         self.objects = ObjectsView(server, self.runtime.scene_catalog)
         self.traces = TraceView(server)
-        self.gizmo = TargetGizmo(server, self.commands)
+        self.gizmo = TargetGizmo(server, self.commands, permit=self.access.permit)
         self.workspace = WorkspaceView(
             server, description, samples=self.runtime.settings.workspace_samples
         )
@@ -228,26 +236,47 @@ class Viewer:
             error = np.array([p[1] for p in self._plot])
             pressure = np.stack([p[2] for p in self._plot])
             self.panels.show_plots(t, error, pressure)
-        self.panels.show_status(status_markdown(self.runtime, state, self.gizmo.status))
+        self.panels.show_status(
+            status_markdown(self.runtime, state, self.gizmo.status)
+            + "  \n"
+            + self.access.status_line()
+        )
         self.panels.show_workspace_note(self.workspace.note)
 
     # --- PanelActions (viser's threads) -----------------------------------------------------
     def on_estop(self) -> None:
         self.commands.call("estop", self.runtime.estop)
 
-    def on_reset(self) -> None:
-        self.commands.call("reset", self.runtime.reset)
+    def on_reset(self, client: viser.ClientHandle | None) -> None:
+        if self._permitted(client, "Reset"):
+            self.commands.call("reset", self.runtime.reset)
 
-    def on_prismatic(self, enabled: bool) -> None:
-        self.commands.call("prismatic", self.runtime.set_prismatic, enabled)
+    def on_prismatic(self, enabled: bool, client: viser.ClientHandle | None) -> None:
+        if self._permitted(client, "Prismatic joint"):
+            self.commands.call("prismatic", self.runtime.set_prismatic, enabled)
+            return
+        snapshot = self.runtime.snapshot
+        if snapshot is not None:  # the box back to what the arm does
+            self.panels.sync_prismatic(snapshot.state.prismatic_enabled)
+
+    def _permitted(self, client: viser.ClientHandle | None, what: str) -> bool:
+        """Whether `client` may command now (the control lease); tells it why not."""
+        refusal = self.access.permit(client)
+        if refusal is not None:
+            notify(client, f"{what} refused", refusal, "red")
+        return refusal is None
 
     def on_workspace(self, choice: str) -> None:
         self.workspace.show(choice)
 
     def on_trajectory(self, shape: str, client: viser.ClientHandle | None) -> None:
+        if not self._permitted(client, "Task"):
+            return
         self._submit("trajectory", {"shape": shape}, f"{shape} queued", client)
 
     def on_pick_place(self, client: viser.ClientHandle | None) -> None:
+        if not self._permitted(client, "Pick and place"):
+            return
         snapshot = self.runtime.snapshot
         prismatic = snapshot.state.prismatic_enabled if snapshot else True
         q_p = float(snapshot.state.q[0]) if snapshot and snapshot.state.q else None

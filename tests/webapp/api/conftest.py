@@ -33,17 +33,18 @@ def http(live: LiveServer) -> Iterator[httpx.Client]:
 @pytest.fixture
 def arm(live: LiveServer, http: httpx.Client) -> Iterator[httpx.Client]:
     """The client, with the arm put back afterwards: no task running, re-armed, prismatic on,
-    gripper open, holding."""
+    gripper open, holding, the control lease free."""
     yield http
     runner, runtime = live.runner, live.runtime
     assert runner is not None and runtime is not None
+    live.free_lease()  # a test's client may hold it (the clean-up commands anonymously)
     for task in live.call(runner.list):
         if task.status not in FINAL:
             http.delete(f"/api/tasks/{task.id}")
     wait_for(lambda: all(t.status in FINAL for t in live.call(runner.list)), 5.0, "tasks to stop")
     state = http.get("/api/state").json()
-    if state["mode"] == "estop":
-        assert http.post("/api/reset").status_code == 200
+    if state["mode"] in ("estop", "safe"):  # safe: a latched fault (e.g. a mocap stall)
+        wait_for(lambda: http.post("/api/reset").status_code == 200, 5.0, "re-arm")
     assert http.put("/api/prismatic", json={"enabled": True}).status_code == 200
     assert http.put("/api/gripper", json={"closed": False}).status_code == 200
     wait_for(lambda: http.get("/api/state").json()["mode"] == "holding", 5.0, "holding")

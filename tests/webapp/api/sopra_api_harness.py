@@ -42,9 +42,10 @@ def free_port() -> int:
 
 
 class LiveServer:
-    """Runtime + runner + uvicorn on a loop in a thread; the bridge as a child process."""
+    """Runtime + runner + uvicorn on a loop in a thread; the bridge as a child process.
+    `settings` override `ServeSettings` fields (a token, CORS origins, lease times)."""
 
-    def __init__(self, stderr_path: Path) -> None:
+    def __init__(self, stderr_path: Path, **settings: Any) -> None:
         self.api_port = free_port()
         self.zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.settings = ServeSettings(
@@ -53,6 +54,7 @@ class LiveServer:
             zenoh_listen=(self.zenoh_endpoint,),
             robot=ROBOT,
             workspace_samples=WORKSPACE_SAMPLES,
+            **settings,
         )
         self.base_url = f"http://127.0.0.1:{self.api_port}"
         self.stderr_path = stderr_path
@@ -92,6 +94,18 @@ class LiveServer:
             return fn()
 
         return self.run(wrapper(), timeout)
+
+    def free_lease(self) -> None:
+        """Free the control lease, whoever holds it (as if it had lapsed)."""
+        runtime = self.runtime
+        assert runtime is not None
+
+        def drop() -> None:
+            held = runtime.lease.holder()
+            if held is not None:
+                runtime.lease.release(held.client)
+
+        self.call(drop)
 
     def _bridge_log(self) -> str:
         with contextlib.suppress(OSError):

@@ -201,7 +201,7 @@ def test_switches_need_json_booleans(
 
 
 def test_operator_token(live: LiveServer, arm: httpx.Client) -> None:
-    """With a token, mutating requests need it (401 without or wrong); the e-stop never does."""
+    """With a token, mutating requests need it (401 without, 403 wrong); the e-stop never does."""
     runtime = live.runtime
     assert runtime is not None
     original = runtime.settings
@@ -213,7 +213,7 @@ def test_operator_token(live: LiveServer, arm: httpx.Client) -> None:
         assert r.json()["detail"].startswith("this server needs the operator token")
         assert r.headers["www-authenticate"] == "Bearer"
         r = arm.put("/api/target", json=goal, headers={"Authorization": "Bearer nope"})
-        assert r.status_code == 401
+        assert r.status_code == 403
         assert r.json() == {"detail": "wrong operator token"}
         ok = {"Authorization": "Bearer s3cret"}
         assert arm.put("/api/target", json=goal, headers=ok).status_code == 200

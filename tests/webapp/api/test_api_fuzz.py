@@ -56,7 +56,9 @@ def test_no_5xx_and_responses_conform(api_schema: Any, live: LiveServer, arm: ht
             fuzz()
         except Exception as exc:  # collect every operation's failure, then report them all
             failures.append(f"{operation.label}: {exc}")
-        # Undo what the operation did (tasks queued, e-stop, a moved target) before the next.
+        # Undo what the operation did (tasks queued, e-stop, a moved target, a lease taken by
+        # a generated client) before the next.
+        live.free_lease()
         for task in arm.get("/api/tasks").json()["tasks"]:
             if task["status"] in ("queued", "running"):
                 arm.delete(task["url"])

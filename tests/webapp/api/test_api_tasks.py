@@ -100,7 +100,7 @@ def test_cancel_finished_task_is_409(arm: httpx.Client) -> None:
 
 def test_unknown_task_is_404(http: httpx.Client) -> None:
     """GET and DELETE of an unknown id: 404 naming the id."""
-    detail = "no task with id 'nope' (GET /api/tasks lists the tasks of this server run)"
+    detail = "no task with id 'nope' (GET /api/tasks lists the known tasks)"
     for method in ("GET", "DELETE"):
         r = http.request(method, "/api/tasks/nope")
         assert r.status_code == 404
