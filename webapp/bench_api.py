@@ -3,9 +3,10 @@
 The server runs as users run it (a subprocess with its simulated bridge, the control loop at
 its default rate, the viewer) with 4 viewer clients connected over viser's websocket and
 reading every frame. Phase 1 measures the loop's deadline misses for `seconds` without API
-load (the baseline); phase 2 the same with a load generator in another process hammering
-`GET /api/state` over keep-alive connections. Reported: requests/s, and the miss fraction in
-both phases (from the loop's own counters, read before and after each phase).
+load (the baseline); phase 2 the same with a load generator in another process sending
+`GET /api/state` as fast as the server answers over keep-alive connections (its capacity);
+phase 3 with the requests paced at 1000/s. Reported: requests/s, and the miss fraction in
+each phase (from the loop's own counters, read before and after each phase).
 
 The load generator speaks bare HTTP/1.1 on asyncio streams: an HTTP client library would
 cost more CPU per request than the server on these 2 cores and measure itself instead.
@@ -27,6 +28,8 @@ from typing import Any
 import msgspec
 
 VIEWER_CLIENTS = 4
+PACED_RPS = 1000.0
+"""The issue's load figure: misses are also measured with the requests paced at this rate."""
 CONNECTIONS = 8
 """Concurrent keep-alive connections of the load generator."""
 START_TIMEOUT_S = 60.0
@@ -52,7 +55,10 @@ async def _get(
     return status, await reader.readexactly(length)
 
 
-async def _load(port: int, seconds: float, connections: int) -> dict[str, Any]:
+async def _load(
+    port: int, seconds: float, connections: int, rate_rps: float | None = None
+) -> dict[str, Any]:
+    """Requests for `seconds`: as fast as the server answers, or paced at `rate_rps` in all."""
     request = b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\nAccept: application/json\r\n\r\n"
     counts = [0] * connections
     errors = [0] * connections
@@ -61,8 +67,13 @@ async def _load(port: int, seconds: float, connections: int) -> dict[str, Any]:
 
     async def worker(i: int) -> None:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        period = connections / rate_rps if rate_rps else 0.0
+        next_t = time.monotonic() + i * period / connections
         try:
             while time.monotonic() < deadline:
+                if period:
+                    next_t += period
+                    await asyncio.sleep(max(0.0, next_t - time.monotonic()))
                 t0 = time.perf_counter()
                 status, _body = await _get(reader, writer, request)
                 latencies.append(time.perf_counter() - t0)
@@ -86,8 +97,10 @@ async def _load(port: int, seconds: float, connections: int) -> dict[str, Any]:
     }
 
 
-def _load_process(port: int, seconds: float, connections: int, out: Any) -> None:
-    out.send(asyncio.run(_load(port, seconds, connections)))
+def _load_process(
+    port: int, seconds: float, connections: int, rate_rps: float | None, out: Any
+) -> None:
+    out.send(asyncio.run(_load(port, seconds, connections, rate_rps)))
 
 
 async def _viewer_client(port: int, stop: asyncio.Event, received: list[int]) -> None:
@@ -174,14 +187,20 @@ async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, A
         idle = _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
         frames_idle = len(received)
 
-        ctx = mp.get_context("spawn")
-        parent, child = ctx.Pipe(duplex=False)
-        gen = ctx.Process(target=_load_process, args=(api_port, seconds, CONNECTIONS, child))
-        before = await asyncio.to_thread(_loop_counters, api_port)
-        gen.start()
-        load = await asyncio.to_thread(parent.recv)
-        await asyncio.to_thread(gen.join, 10)
-        loaded = _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
+        async def phase(rate_rps: float | None) -> tuple[dict[str, Any], dict[str, Any]]:
+            ctx = mp.get_context("spawn")
+            parent, child = ctx.Pipe(duplex=False)
+            args = (api_port, seconds, CONNECTIONS, rate_rps, child)
+            gen = ctx.Process(target=_load_process, args=args)
+            gen.start()
+            await asyncio.sleep(0.5)  # the generator's interpreter starts before counting
+            before = await asyncio.to_thread(_loop_counters, api_port)
+            load = await asyncio.to_thread(parent.recv)
+            await asyncio.to_thread(gen.join, 10)
+            return load, _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
+
+        load, loaded = await phase(None)
+        paced_load, paced = await phase(PACED_RPS)
     finally:
         stop.set()
         await asyncio.gather(*clients, return_exceptions=True)
@@ -189,6 +208,8 @@ async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, A
         "idle": idle,
         "loaded": loaded,
         "load": load,
+        "paced": paced,
+        "paced_load": paced_load,
         "viewer_frames_per_client_per_s": frames_idle / VIEWER_CLIENTS / (seconds + 2.0),
     }
 
@@ -230,6 +251,9 @@ def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict
         "miss_fraction_idle": result["idle"]["fraction"],
         "miss_fraction_loaded": result["loaded"]["fraction"],
         "miss_rise_pp": rise_pp,
+        "paced_rps": result["paced_load"]["requests"] / result["paced_load"]["seconds"],
+        "miss_fraction_paced": result["paced"]["fraction"],
+        "miss_rise_paced_pp": 100.0 * (result["paced"]["fraction"] - result["idle"]["fraction"]),
         "steps_idle": result["idle"]["steps"],
         "steps_loaded": result["loaded"]["steps"],
         "viewer_frames_per_client_per_s": result["viewer_frames_per_client_per_s"],

@@ -100,7 +100,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
         print(
             f"  loop deadline misses: {api['miss_fraction_idle']:.2%} without the load, "
-            f"{api['miss_fraction_loaded']:.2%} with it ({api['miss_rise_pp']:+.2f} points)"
+            f"{api['miss_fraction_loaded']:.2%} at full load ({api['miss_rise_pp']:+.2f} points), "
+            f"{api['miss_fraction_paced']:.2%} at {api['paced_rps']:,.0f} requests/s "
+            f"({api['miss_rise_paced_pp']:+.2f} points)"
         )
     if "loop" in result:
         for key in ("loop", "loop_1khz"):
