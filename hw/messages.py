@@ -133,6 +133,8 @@ def _check_floats(topic: str, field: str, values: object, length: int | None) ->
         raise MessageError(topic, field, f"expected a list, got {type(values).__name__}")
     if length is not None and len(values) != length:
         raise MessageError(topic, field, f"expected {length} values, got {len(values)}")
+    if all(type(v) is float and -math.inf < v < math.inf for v in values):
+        return  # the common case, checked fast (NaN fails the comparison)
     for i, v in enumerate(values):
         _check_float(topic, f"{field}[{i}]", v)
 
