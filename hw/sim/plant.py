@@ -107,15 +107,21 @@ class SimPlant:
         f_tip = self._tip_force(p_tip, J_tip @ q_dot)
         if f_tip is not None:
             tau += J_tip.T @ f_tip
-        q_ddot = np.linalg.solve(B, tau)
         # At an end stop the stop's reaction holds the stage (q̈_p = 0) whenever the free
-        # motion would push into it; the arm then moves with the stage fixed.
-        at_top = q[0] <= 0.0 and q_dot[0] <= 0.0 and q_ddot[0] < 0.0
-        at_bottom = q[0] >= self._stroke and q_dot[0] >= 0.0 and q_ddot[0] > 0.0
+        # motion would push into it; the arm then moves with the stage fixed. Solved the
+        # constrained way first: with B a_c = τ + e₀λ, the free a₀ = −λ (B⁻¹)₀₀ and
+        # (B⁻¹)₀₀ > 0, so the stop holds iff its reaction λ points out of it — one solve
+        # instead of two while the stage rests at a stop (the common case).
+        at_top = q[0] <= 0.0 and q_dot[0] <= 0.0
+        at_bottom = q[0] >= self._stroke and q_dot[0] >= 0.0
         if at_top or at_bottom:
-            q_ddot = np.zeros_like(q_ddot)
-            q_ddot[1:] = np.linalg.solve(B[1:, 1:], tau[1:])
-        return q_ddot
+            arm = np.linalg.solve(B[1:, 1:], tau[1:])
+            reaction = float(B[0, 1:] @ arm) - tau[0]
+            if (at_top and reaction > 0.0) or (at_bottom and reaction < 0.0):
+                q_ddot = np.zeros_like(tau)
+                q_ddot[1:] = arm
+                return q_ddot
+        return np.linalg.solve(B, tau)
 
     def _bend_limit(self, q: Array, tau: Array) -> None:
         """Strain stiffening beyond `bend_limit_rad`: keeps every segment well short of the
