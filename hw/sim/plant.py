@@ -160,8 +160,10 @@ class SimPlant:
         max_dp = cfg.valve_slew_pa_per_s * dt
         pam = self.robot.pam
         for _ in range(n_steps):
-            dp = np.clip((self.setpoint_pa - self.pressure_pa) * (dt / tau_v), -max_dp, max_dp)
-            self.pressure_pa = np.clip(self.pressure_pa + dp, 0.0, self.limits_pa)
+            # np.minimum/np.maximum: np.clip's wrapper costs ~3 µs per call on 8 values.
+            dp = (self.setpoint_pa - self.pressure_pa) * (dt / tau_v)
+            dp = np.minimum(np.maximum(dp, -max_dp), max_dp)
+            self.pressure_pa = np.minimum(np.maximum(self.pressure_pa + dp, 0.0), self.limits_pa)
             target = pam.contraction_weight(float(self.q_dot[0]))
             if cfg.pam_hysteresis_time_s > 0:
                 self.pam_mode += (target - self.pam_mode) * min(1.0, dt / cfg.pam_hysteresis_time_s)
