@@ -29,7 +29,10 @@ def _stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def _common(parser: argparse.ArgumentParser) -> None:
+def _common(parser: argparse.ArgumentParser, json_output: bool = False) -> None:
+    """--config and --robot, which every command takes; --json for those that print results."""
+    if json_output:
+        parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     parser.add_argument(
         "--config",
         type=Path,
@@ -528,8 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
         "can hold against stiffness and gravity; volumes by voxel occupancy and by the paper's "
         "fitted shells, with and without the prismatic joint, beside the paper's ×2.2.",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _common(p, json_output=True)
     p.add_argument(
         "--samples", type=int, default=200_000, metavar="N", help="per mode (default 200000)"
     )
@@ -558,12 +560,11 @@ def build_parser() -> argparse.ArgumentParser:
         "instead runs the served system under steady use and reports memory, deadline misses "
         "and latencies over time.",
     )
-    _common(p)
+    _common(p, json_output=True)
     p.add_argument("what", nargs="?", choices=["soak"], help="soak: the long-run test")
     p.add_argument(
         "--minutes", type=float, default=10.0, metavar="N", help="soak length (default 10)"
     )
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument(
         "--seconds",
         type=float,
@@ -638,8 +639,7 @@ def build_parser() -> argparse.ArgumentParser:
         "mismatch and noise) and prints mean and max tip error beside the paper's hardware "
         "figures; then again with the prismatic joint locked.",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _common(p, json_output=True)
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write a PNG per run")
     p.add_argument(
         "--through-zenoh",
@@ -657,9 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Bisects the tip payload in the simulated plant: the largest mass with which "
         "the PAMs at their pressure limit still pull the stage to the top of its stroke.",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="(unused; for `all`)")
+    _common(p, json_output=True)
     p.set_defaults(func=cmd_experiment_payload)
 
     p = experiment_sub.add_parser(
@@ -670,8 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
         "object's pose in the plant. Each run varies the object's start by a few mm (seeded). "
         "Then again with the prismatic joint locked contracted (expected to fail: unreachable).",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _common(p, json_output=True)
     p.add_argument("--runs", type=int, default=10, metavar="N", help="runs per task (10)")
     p.add_argument("--seed", type=int, default=0, help="start-pose and noise seed (0)")
     p.set_defaults(func=cmd_experiment_tasks)
@@ -683,8 +680,7 @@ def build_parser() -> argparse.ArgumentParser:
         "contracted and fully extended (lockstep simulation) and reports the stage's lateral "
         "motion and the lateral load the shaft carries (the paper's lateral-stiffness figure).",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _common(p, json_output=True)
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="write lateral.png")
     p.set_defaults(func=cmd_experiment_lateral)
 
@@ -694,8 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Runs workspace (if available), tracking, payload, pick tasks and lateral "
         "and writes one Markdown report with each of the paper's numbers beside ours.",
     )
-    _common(p)
-    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    _common(p, json_output=True)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="report directory")
     p.add_argument("--runs", type=int, default=None, metavar="N", help="task runs (10; quick 1)")
     p.add_argument("--seed", type=int, default=0, help="seed (0)")
