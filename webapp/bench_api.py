@@ -23,6 +23,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import msgspec
@@ -214,13 +215,12 @@ async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, A
     }
 
 
-def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict[str, Any]:
-    """Start `sopra serve` (simulated plant), connect 4 viewer clients, measure both phases.
-
-    Returns `rps` and the loop's deadline miss fraction without and with the load, and the
-    rise in percentage points (`miss_rise_pp`)."""
+@contextlib.contextmanager
+def served(robot: str, rate_hz: float | None = None) -> Iterator[tuple[int, int, int]]:
+    """`sopra serve` (simulated plant) on free ports, ready (arm held, workspace computed):
+    yields (pid, API port, viewer port); SIGTERM afterwards."""
     api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
-    cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", "benchapi"]
+    cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", robot]
     cmd += ["--api-port", str(api_port), "--viser-port", str(viser_port)]
     cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
     if rate_hz is not None:
@@ -228,7 +228,7 @@ def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait_live(proc, api_port)
-        result = asyncio.run(_phases(api_port, viser_port, seconds))
+        yield proc.pid, api_port, viser_port
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -236,6 +236,15 @@ def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict[str, Any]:
+    """Start `sopra serve` (simulated plant), connect 4 viewer clients, measure the phases.
+
+    Returns `rps` and the loop's deadline miss fraction without load, at full load and paced,
+    and the rises in percentage points (`miss_rise_pp`, `miss_rise_paced_pp`)."""
+    with served("benchapi", rate_hz) as (_pid, api_port, viser_port):
+        result = asyncio.run(_phases(api_port, viser_port, seconds))
     load = result["load"]
     rps = load["requests"] / load["seconds"]
     rise_pp = 100.0 * (result["loaded"]["fraction"] - result["idle"]["fraction"])

@@ -13,9 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -23,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from webapp.bench_api import VIEWER_CLIENTS, _free_port, _get, _viewer_client, _wait_live
+from webapp.bench_api import VIEWER_CLIENTS, _get, _viewer_client, served
 
 TARGETS_M = np.array(
     [[0.0, 0.0, -0.31], [0.03, 0.0, -0.31], [0.0, 0.03, -0.32], [-0.03, 0.0, -0.30]]
@@ -193,27 +190,14 @@ def bench_soak(
 ) -> dict[str, Any]:
     """Run the soak; rows per interval and a summary of the trends."""
     say = progress or (lambda _m: None)
-    api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
-    cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", "benchsoak"]
-    cmd += ["--api-port", str(api_port), "--viser-port", str(viser_port)]
-    cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        _wait_live(proc, api_port)
+    with served("benchsoak") as (pid, api_port, viser_port):
         say(
             f"soak: {minutes:g} min, {VIEWER_CLIENTS} viewer clients, GET /api/state at "
             f"{poll_hz:g} Hz, a new target every {move_s:g} s; a row every {interval_s:g} s"
         )
         rows = asyncio.run(
-            _soak(api_port, viser_port, proc.pid, minutes, interval_s, poll_hz, move_s, say)
+            _soak(api_port, viser_port, pid, minutes, interval_s, poll_hz, move_s, say)
         )
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
     rss = [r["rss_mb"] for r in rows]
     t_min = [r["t_s"] / 60.0 for r in rows]
     slope = float(np.polyfit(t_min, rss, 1)[0]) if len(rows) >= 2 else None
