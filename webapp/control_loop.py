@@ -52,6 +52,7 @@ FRAME_PERIOD_WINDOW = 64
 """Recent frame intervals the period estimate takes the median of."""
 MIN_INTERVALS = 8
 LATCHED_SUFFIX = "vented, latched until POST /api/reset"
+_DIGITS = re.compile(r"\d+")
 
 
 @dataclass
@@ -137,6 +138,8 @@ class ControlLoop:
         self.on_fault: Callable[[str, bool], None] | None = None
         """Called on the loop thread with (fault, raised) at each fault transition."""
         self._fault_keys: dict[str, str] = {}
+        self._fault_texts: list[str] = []
+        """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
         self._stop = asyncio.Event()
         self._run_loop: asyncio.AbstractEventLoop | None = None
         self.lock = threading.RLock()
@@ -254,6 +257,10 @@ class ControlLoop:
         """Mocap frame period, the median of recent arrival intervals per seq step [s]."""
         return self._period_s
 
+    def hold_after_s(self) -> float:
+        """No fresh mocap for longer than this: the last pressures are held [s]."""
+        return self.hold_periods * self._period_s
+
     def frame_age_s(self, now_ns: int) -> float | None:
         """Time since the newest fresh frame arrived [s], None before the first."""
         if not self._frame_arrival_ns:
@@ -274,7 +281,10 @@ class ControlLoop:
 
     def _track_faults(self, now_ns: int, faults: list[str]) -> None:
         """Log raised and cleared faults; numbers (ages) don't make a fault new."""
-        keys = {re.sub(r"\d+", "#", f): f for f in faults}
+        if faults == self._fault_texts:
+            return  # the same texts as last step (most steps): same keys, no transition
+        self._fault_texts = faults
+        keys = {_DIGITS.sub("#", f): f for f in faults}
         for key, text in keys.items():
             if key not in self._fault_keys:
                 self.fault_log.append((now_ns, text, True))
@@ -308,10 +318,10 @@ class ControlLoop:
             mode, faults = "safe", list(self.latched)
         elif est is None or age is None:
             mode, faults = "safe", ["no mocap estimate"]
-        elif age > self.hold_periods * self.frame_period_s():
+        elif age > self.hold_after_s():
             # Stale: repeat the last command rather than run the controller on old data.
             if self.last_command is not None:
-                pressure = np.asarray(self.last_command.pressure_pa, dtype=float)
+                pressure = self.last_command.pressure_pa
             mode = "running" if self._trajectory is not None else "holding"
             faults = [f"mocap stale {age * 1e3:.0f} ms: holding pressures"]
         else:

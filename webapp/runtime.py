@@ -122,10 +122,10 @@ class Runtime:
         self.on_change: list[Callable[[str], None]] = []
         """Called on the loop thread after mode/target/prismatic changes (e.g. the viewer)."""
         self.lease = ControlLease(settings.lease_s, settings.implicit_lease_s)
+        """One commanding client at a time (REST and the viewer share it)."""
         self.recorder = Recorder()
         """Records commands, wire traffic and events (idle until the composition root
         starts it)."""
-        """One commanding client at a time (REST and the viewer share it)."""
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -248,6 +248,14 @@ class Runtime:
         for callback in self.on_change:
             callback(kind)
 
+    def take_lease(self, client: str, label: str = "") -> None:
+        """Take or renew the control lease (raises LeaseHeldError); an event when it changes
+        hands (REST `POST /api/lease` and the viewer's browsers both come here)."""
+        before = self.lease.holder()
+        self.lease.acquire(client, label)
+        if before is None or before.client != client:
+            self.event("lease", f"control lease taken by {client!r}")
+
     # --- state ---------------------------------------------------------------------------
     def state(self) -> TelemetryState:
         assert self.control is not None
@@ -356,7 +364,7 @@ class Runtime:
                     "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
                     "running? see GET /api/health)"
                 )
-            if age > control.hold_periods * control.frame_period_s():
+            if age > control.hold_after_s():
                 return (
                     f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
                     "ago); re-arming needs live frames (see GET /api/health)"

@@ -36,19 +36,6 @@ CREATE TABLE IF NOT EXISTS tasks (
     run_id      TEXT NOT NULL
 )
 """
-_COLUMNS = (
-    "id",
-    "kind",
-    "spec",
-    "status",
-    "created_ns",
-    "started_ns",
-    "finished_ns",
-    "error",
-    "progress",
-    "result",
-    "run_id",
-)
 
 
 class StoredTask(NamedTuple):
@@ -66,6 +53,9 @@ class StoredTask(NamedTuple):
     result: dict[str, Any]
     run_id: str
     """Which server run created it (its start time in ns, as a string)."""
+
+
+_COLUMNS = StoredTask._fields
 
 
 class TaskStore:
@@ -147,10 +137,5 @@ class TaskStore:
         rows = self._db.execute(
             f"SELECT {', '.join(_COLUMNS)} FROM tasks ORDER BY created_ns, rowid"
         ).fetchall()
-        out = []
-        for row in rows:
-            values = dict(zip(_COLUMNS, row, strict=True))
-            values["spec"] = json.loads(values["spec"])
-            values["result"] = json.loads(values["result"])
-            out.append(StoredTask(**values))
-        return out
+        tasks = [StoredTask._make(row) for row in rows]
+        return [t._replace(spec=json.loads(t.spec), result=json.loads(t.result)) for t in tasks]

@@ -93,18 +93,9 @@ class TaskRunner:
         if store is not None:
             interrupted = store.interrupt_unfinished()
             for row in store.load():
-                self.tasks[row.id] = Task(
-                    kind=row.kind,
-                    spec=row.spec,
-                    id=row.id,
-                    status=TaskStatus(row.status),
-                    created_ns=row.created_ns,
-                    started_ns=row.started_ns,
-                    finished_ns=row.finished_ns,
-                    error=row.error,
-                    progress=row.progress,
-                    result=row.result,
-                )
+                values = row._asdict()
+                del values["run_id"]
+                self.tasks[row.id] = Task(**values | {"status": TaskStatus(row.status)})
             for task_id in interrupted:
                 detail = f"task {task_id} interrupted: {RESTART_REASON}"
                 self.runtime.event("task", detail, id=task_id, status="interrupted")
@@ -112,18 +103,7 @@ class TaskRunner:
     def _save(self, task: Task) -> None:
         """Persist `task` (raises on a storage error: the caller decides)."""
         if self.store is not None:
-            self.store.save(
-                id=task.id,
-                kind=task.kind,
-                spec=task.spec,
-                status=task.status.value,
-                created_ns=task.created_ns,
-                started_ns=task.started_ns,
-                finished_ns=task.finished_ns,
-                error=task.error,
-                progress=task.progress,
-                result=task.result,
-            )
+            self.store.save(**vars(task) | {"status": task.status.value})
 
     def _save_transition(self, task: Task) -> None:
         try:
