@@ -8,6 +8,7 @@ at start-up. Reading (state, scene, tasks, telemetry) stays open; the e-stop nev
 
 from __future__ import annotations
 
+import hmac
 import ipaddress
 import secrets
 from typing import NamedTuple
@@ -21,6 +22,11 @@ class OperatorToken(NamedTuple):
     """None: no token needed (loopback without `--token`)."""
     generated: bool
     """Made here (print it once; it is not stored anywhere)."""
+
+
+def token_matches(given: str, token: str) -> bool:
+    """Whether a client's token is the operator token (constant-time; empty never matches)."""
+    return bool(given) and hmac.compare_digest(given.encode(), token.encode())
 
 
 def is_loopback(host: str) -> bool:

@@ -8,12 +8,12 @@ runtime state is only touched on the loop thread.
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from webapp.access import token_matches
 from webapp.api.workspace_cache import WorkspaceCache
 from webapp.control_loop import ControlLoop
 from webapp.lease import LeaseHeldError
@@ -70,7 +70,7 @@ async def require_token(
             "(the value given to `sopra serve --token`, or printed when it started)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    if not hmac.compare_digest(credentials.credentials.encode(), token.encode()):
+    if not token_matches(credentials.credentials, token):
         raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong operator token")
 
 

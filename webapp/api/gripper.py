@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 
 from webapp.api.deps import ControlDep, OperatorDep, RuntimeDep, require_arm_free
-from webapp.api.schemas import INVALID, UNAUTHORIZED, ErrorPublic, GripperPublic, GripperUpdate
+from webapp.api.schemas import ARM_BUSY, INVALID, UNAUTHORIZED, GripperPublic, GripperUpdate
 
 router = APIRouter(tags=["gripper"])
 
@@ -17,10 +17,7 @@ router = APIRouter(tags=["gripper"])
     responses={
         **INVALID,
         **UNAUTHORIZED,
-        409: {
-            "model": ErrorPublic,
-            "description": "a task owns the arm, or another client holds the lease",
-        },
+        **ARM_BUSY,
     },
 )
 async def put_gripper(

@@ -51,13 +51,10 @@ async def get_lease(runtime: RuntimeDep) -> LeasePublic:
 async def acquire_lease(body: LeaseAcquire, runtime: RuntimeDep) -> LeasePublic:
     """Take the lease for `client`, or renew it (heartbeat) if `client` holds it already.
     Then send the same id in `X-Sopra-Client` with every command."""
-    before = runtime.lease.holder()
     try:
-        runtime.lease.acquire(body.client, body.label or "")
+        runtime.take_lease(body.client, body.label or "")
     except LeaseHeldError as exc:
         raise lease_conflict(exc) from None
-    if before is None or before.client != body.client:
-        runtime.event("lease", f"control lease taken by {body.client!r}")
     return lease_public(runtime.lease)
 
 

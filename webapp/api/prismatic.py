@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 
 from webapp.api.deps import ControlDep, OperatorDep, RuntimeDep, require_arm_free
-from webapp.api.schemas import INVALID, UNAUTHORIZED, ErrorPublic, PrismaticPublic, PrismaticUpdate
+from webapp.api.schemas import ARM_BUSY, INVALID, UNAUTHORIZED, PrismaticPublic, PrismaticUpdate
 from webapp.control_loop import ControlLoop
 
 router = APIRouter(tags=["prismatic"])
@@ -26,10 +26,7 @@ def _public(control: ControlLoop) -> PrismaticPublic:
     responses={
         **INVALID,
         **UNAUTHORIZED,
-        409: {
-            "model": ErrorPublic,
-            "description": "a task owns the arm, or another client holds the lease",
-        },
+        **ARM_BUSY,
     },
 )
 async def put_prismatic(

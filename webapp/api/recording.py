@@ -14,6 +14,7 @@ import time
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from webapp.api.deps import CLIENT_HEADER
 from webapp.recording import Recorder, RequestRecord, as_client
 
 CLIENT_SEQ_HEADER = "X-Client-Seq"
@@ -23,7 +24,7 @@ MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
 def request_client(scope: Scope) -> tuple[str, int | None]:
     """The recorder's label of a request's client and its seq header (None when absent)."""
     headers = Headers(scope=scope)
-    name = headers.get("x-sopra-client")
+    name = headers.get(CLIENT_HEADER.lower())
     if not name:
         host, port = scope.get("client") or ("unknown", 0)
         name = f"anonymous@{host}:{port}"

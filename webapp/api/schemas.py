@@ -82,6 +82,13 @@ UNAUTHORIZED: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorPublic, "description": "operator token missing (`--token`)"},
     403: {"model": ErrorPublic, "description": "operator token wrong"},
 }
+ARM_BUSY: dict[int | str, dict[str, Any]] = {
+    409: {
+        "model": ErrorPublic,
+        "description": "a task owns the arm, or another client holds the lease",
+    }
+}
+"""409 of a command that needs only the lease and a free arm (prismatic joint, gripper)."""
 
 # --- health, config, state, scene ------------------------------------------------------------
 

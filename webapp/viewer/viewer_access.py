@@ -16,11 +16,11 @@ client-scoped handles of the viewer.
 from __future__ import annotations
 
 import contextlib
-import hmac
 import threading
 
 import viser
 
+from webapp.access import token_matches
 from webapp.lease import LeaseHeldError, describe
 from webapp.runtime import Runtime
 
@@ -65,7 +65,7 @@ class ViewerAccess:
 
     def _check_token(self, client: viser.ClientHandle, given: str) -> None:
         token = self.runtime.settings.token or ""
-        ok = bool(given) and hmac.compare_digest(given.encode(), token.encode())
+        ok = token_matches(given, token)
         with self._lock:
             if ok:
                 self._authorized.add(client.client_id)
@@ -94,15 +94,11 @@ class ViewerAccess:
                 authorized = client.client_id in self._authorized
             if not authorized:
                 return "enter the operator token in the Access folder first"
-        me = lease_client(client.client_id)
-        before = self.runtime.lease.holder()
         try:
             # like `POST /api/lease`: a full lease, renewed by every drag step and click
-            self.runtime.lease.acquire(me, f"browser {client.client_id}")
+            self.runtime.take_lease(lease_client(client.client_id), f"browser {client.client_id}")
         except LeaseHeldError as exc:
             return str(exc)
-        if before is None or before.client != me:
-            self.runtime.event("lease", f"control lease taken by {me!r}")
         return None
 
     def status_line(self) -> str:
