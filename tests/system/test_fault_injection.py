@@ -12,83 +12,53 @@ At 200 Hz mocap the hold threshold is 3 periods = 15 ms, the safe latch 500 ms.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
+import functools
 import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import httpx
 import pytest
+import sopra_test_support
 import zenoh
+from sopra_test_support import REPO, BridgeProcess, ServerThread, free_port
 
-from control.description import load_description
 from hw.keys import Keys
 from hw.messages import ValveState, decode_valve_state
 from hw.session import ZenohSettings, open_session
 from hw.sim.bridge import WATCHDOG_FAULT
-from webapp.runtime import VALVES_LOST, Runtime, ServeSettings
-from webapp.tasks import TaskRunner, TaskStatus
+from webapp.runtime import VALVES_LOST, ServeSettings
+from webapp.tasks import TaskStatus
 
-REPO = Path(__file__).resolve().parents[2]
-BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
 ROBOT = f"faults{os.getpid()}"
 KEYS = Keys(ROBOT)
 HOLD = "holding pressures"
 LATCHED = "latched until POST /api/reset"
-T = TypeVar("T")
+wait_for = functools.partial(sopra_test_support.wait_for, every=0.01)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str, every: float = 0.01) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(every)
-
-
-class Bridge:
+class Bridge(BridgeProcess):
     """`sopra bridge sim --fault-injection` listening on its own port (so injectors and
     observers reach it directly) and connecting to the server."""
 
     def __init__(self, server_endpoint: str, stderr_path: Path) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.stderr_path = stderr_path
-        with stderr_path.open("wb") as stderr:
-            self.proc = subprocess.Popen(
-                [
-                    *BRIDGE_SIM,
-                    "--robot",
-                    ROBOT,
-                    "--zenoh-connect",
-                    server_endpoint,
-                    "--zenoh-listen",
-                    self.endpoint,
-                    "--fault-injection",
-                ],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=stderr,
-            )
+        super().__init__(
+            [
+                *["--robot", ROBOT, "--zenoh-connect", server_endpoint],
+                *["--zenoh-listen", self.endpoint, "--fault-injection"],
+            ],
+            stderr_path,
+        )
         self.session: zenoh.Session | None = None
 
     def connect(self) -> None:
@@ -108,88 +78,37 @@ class Bridge:
         self.proc.wait(5)
         return t
 
-    def stop(self) -> None:
+    def stop(self) -> int:
         if self.session is not None:
             with contextlib.suppress(Exception):
                 self.session.close()
             self.session = None
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        return super().stop()
 
     def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")[-3000:]
+        return super().stderr()[-3000:]
 
 
-class Served:
+class Served(ServerThread):
     """Runtime + TaskRunner on an asyncio loop in a thread (the server), bridges as children."""
 
     def __init__(self, tmp_path: Path) -> None:
         self.tmp_path = tmp_path
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.settings = ServeSettings(
-            zenoh_listen=(self.endpoint,),
-            robot=ROBOT,
-            data_dir=tmp_path / "data",
-            workspace_samples=2000,
+        super().__init__(
+            ServeSettings(
+                zenoh_listen=(self.endpoint,),
+                robot=ROBOT,
+                data_dir=tmp_path / "data",
+                workspace_samples=2000,
+            )
         )
-        self.loop: asyncio.AbstractEventLoop | None = None
-        self.runtime: Runtime | None = None
-        self.runner: TaskRunner | None = None
         self.bridges: list[Bridge] = []
-        self._ready = threading.Event()
-        self._stop: asyncio.Event | None = None
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._main, daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-        if not self._ready.wait(30) or self._error is not None:
-            raise RuntimeError(f"server did not start: {self._error!r}")
-
-    def _main(self) -> None:
-        try:
-            asyncio.run(self._serve())
-        except BaseException as exc:
-            self._error = exc
-            self._ready.set()
-
-    async def _serve(self) -> None:
-        self.loop = asyncio.get_running_loop()
-        self._stop = asyncio.Event()
-        runtime = self.runtime = Runtime(self.settings, load_description())
-        await runtime.start()
-        runner = self.runner = TaskRunner(runtime)
-        runtime.tasks = runner
-        runner_task = asyncio.create_task(runner.run())
-        self._ready.set()
-        try:
-            await self._stop.wait()
-        finally:
-            runner_task.cancel()
-            with contextlib.suppress(BaseException):
-                await runner_task
-            await runtime.stop()
 
     def stop(self) -> None:
         for bridge in self.bridges:
             bridge.stop()
-        if self.loop is not None and self._stop is not None and self._thread.is_alive():
-            self.loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(10)
-
-    def call(self, fn: Callable[[], T], timeout: float = 10.0) -> T:
-        """Call `fn()` on the server's loop thread."""
-        assert self.loop is not None
-
-        async def wrapper() -> T:
-            return fn()
-
-        return asyncio.run_coroutine_threadsafe(wrapper(), self.loop).result(timeout)
+        super().stop()
 
     @property
     def control(self) -> Any:

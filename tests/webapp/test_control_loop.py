@@ -15,8 +15,6 @@ import itertools
 import os
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections import deque
@@ -27,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from sopra_test_support import BridgeProcess
 
 from control.controller import Controller, Reference
 from control.description import RobotDescription, load_description
@@ -42,8 +41,6 @@ from hw.sim.plant import SimPlant
 from webapp.control_loop import ControlLoop
 from webapp.runtime import VALVES_LOST, Runtime, ServeSettings
 
-REPO = Path(__file__).resolve().parents[2]
-BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
 KEYS = Keys()
 N = 8
 RATE_HZ = 200.0
@@ -51,33 +48,6 @@ PERIOD_S = 1.0 / RATE_HZ
 
 
 # --- fixtures (as in tests/hw/sim/conftest.py) ------------------------------------------------
-
-
-class BridgeProcess:
-    """One `sopra bridge sim` child with its stderr in a file; `stop()` always ends it."""
-
-    def __init__(self, args: list[str], stderr_path: Path) -> None:
-        self.stderr_path = stderr_path
-        with stderr_path.open("wb") as stderr:
-            self.proc = subprocess.Popen(
-                [*BRIDGE_SIM, *args],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=stderr,
-            )
-
-    def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                self.proc.send_signal(signal.SIGTERM)
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
 
 
 @pytest.fixture

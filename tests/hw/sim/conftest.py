@@ -1,58 +1,17 @@
 """Fixtures for the simulated plant's tests: the robot description, a free loopback endpoint
-and `sopra bridge sim` subprocesses that are always terminated."""
+and `sopra bridge sim` subprocesses that are always terminated
+(`sopra_test_support.BridgeProcess`)."""
 
 from __future__ import annotations
 
-import signal
 import socket
-import subprocess
-import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from sopra_test_support import BRIDGE_SIM, BridgeProcess
 
 from control.description import RobotDescription, load_description
-
-REPO = Path(__file__).resolve().parents[3]
-BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
-"""`sopra bridge sim`, run by the test's own interpreter (the venv's)."""
-
-
-class BridgeProcess:
-    """One `sopra bridge sim` child: its Popen, its stderr (a file) and a sure stop."""
-
-    def __init__(self, args: list[str], stderr_path: Path) -> None:
-        self.stderr_path = stderr_path
-        with stderr_path.open("wb") as stderr:
-            self.proc = subprocess.Popen(
-                [*BRIDGE_SIM, *args],
-                cwd=REPO,
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.DEVNULL,
-                stderr=stderr,
-            )
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stderr(self) -> str:
-        return self.stderr_path.read_text(errors="replace")
-
-    def stop(self) -> int:
-        """SIGTERM, wait, then SIGKILL if it does not stop; the exit code."""
-        if self.proc.poll() is None:
-            try:
-                self.proc.send_signal(signal.SIGTERM)
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        return self.proc.returncode
 
 
 @pytest.fixture(scope="session")

@@ -16,10 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser._messages as vm
-from viewer_live_system import LiveSystem
-from viser_ws_client import BrowserClient, Msg
-
-from webapp.tasks import FINAL
+from viewer_live_system import LiveSystem, port, target
+from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[3]
@@ -50,17 +48,6 @@ def free_lease(live: LiveSystem) -> None:
         live.runtime.lease.release(held.client)
 
 
-def port(live: LiveSystem) -> int:
-    assert live.viewer is not None
-    return live.viewer.port
-
-
-def target(live: LiveSystem) -> np.ndarray:
-    snap = live.runtime.snapshot
-    assert snap is not None
-    return np.array(snap.state.target_position_m)
-
-
 def markdown(m: Msg) -> str:
     """The markdown text a GUI message carries (creation or update), else ''."""
     props = m.get("props") if isinstance(m.get("props"), dict) else {}
@@ -84,17 +71,6 @@ def notification(title: str):
     return pred
 
 
-def at(name: str, p: np.ndarray, tol_m: float = 2e-3):
-    def pred(m: Msg) -> bool:
-        return (
-            m["type"] == "SetPositionMessage"
-            and m["name"] == name
-            and float(np.linalg.norm(np.array(m["position"]) - p)) < tol_m
-        )
-
-    return pred
-
-
 def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveSystem) -> None:
     """A's drag takes the lease; B's drag is refused naming A, B's gizmo snaps back, the
     target stays A's; the panel names A; A's leaving frees the lease."""
@@ -114,7 +90,7 @@ def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveS
                 await b.drag(name, [tuple(goal + np.array([0.0, -0.02, 0.0]))])  # type: ignore[list-item]
                 note = await b.wait_for(notification("Target refused"), 3.0, after_s=t_b)
                 assert f"control lease held by client '{a_id}'" in note["props"]["body"]
-                await b.wait_for(at(name, goal), 3.0, after_s=t_b)
+                await b.wait_for(is_position(name, goal, 2e-3), 3.0, after_s=t_b)
                 assert np.allclose(target(live), goal, atol=1e-6)
                 status = await b.wait_for(lambda m: f"control: client '{a_id}'" in markdown(m))
                 assert "lease" in markdown(status)
@@ -146,15 +122,7 @@ def test_a_rest_holder_blocks_the_buttons_but_not_the_estop(live: LiveSystem) ->
             t1 = time.monotonic()
             await a.send(vm.GuiUpdateMessage(uuid, {"value": False}))
             await a.wait_for(notification("Prismatic joint refused"), 3.0, after_s=t1)
-            await a.wait_for(
-                lambda m: (
-                    m["type"] == "GuiUpdateMessage"
-                    and m["uuid"] == uuid
-                    and m["updates"].get("value") is True
-                ),
-                3.0,
-                after_s=t1,
-            )
+            await a.wait_for(is_gui_value(uuid, True), 3.0, after_s=t1)
             assert control.controller.prismatic_enabled
             await a.click("E-STOP")
             live.wait(lambda: control.estop, "the e-stop to latch", 2.0)
@@ -170,8 +138,7 @@ def test_a_rest_holder_blocks_the_buttons_but_not_the_estop(live: LiveSystem) ->
             assert not control.estop
 
     asyncio.run(scenario())
-    assert all(t.id in known or t.status in FINAL for t in runner.list())
-    assert not [t for t in runner.list() if t.id not in known]
+    assert not [t for t in runner.list() if t.id not in known]  # no button queued a task
 
 
 def test_with_a_token_a_browser_commands_only_after_typing_it(live: LiveSystem) -> None:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser._messages as vm
-from viewer_live_system import LiveSystem, port_is_free
-from viser_ws_client import BrowserClient, Msg
+from viewer_live_system import LiveSystem, port, port_is_free, target
+from viser_ws_client import BrowserClient, is_gui_value, is_position
 
 from webapp.tasks import FINAL
 from webapp.viewer.arm_view import SEGMENTS_NAME
@@ -34,32 +34,10 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSystem]:
         system.stop()
 
 
-def target(live: LiveSystem) -> np.ndarray:
-    snap = live.runtime.snapshot
-    assert snap is not None
-    return np.array(snap.state.target_position_m)
-
-
 def tip(live: LiveSystem) -> np.ndarray:
     snap = live.runtime.snapshot
     assert snap is not None
     return np.array(snap.state.tip_position_m)
-
-
-def is_position(name: str, p: np.ndarray, tol_m: float = 1e-4):
-    def pred(m: Msg) -> bool:
-        return (
-            m["type"] == "SetPositionMessage"
-            and m["name"] == name
-            and float(np.linalg.norm(np.array(m["position"]) - p)) < tol_m
-        )
-
-    return pred
-
-
-def port(live: LiveSystem) -> int:
-    assert live.viewer is not None
-    return live.viewer.port
 
 
 def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveSystem) -> None:
@@ -180,15 +158,7 @@ def test_checkbox_toggles_the_prismatic_joint_for_everyone(live: LiveSystem) -> 
                     f"prismatic_enabled to become {enabled}",
                     3.0,
                 )
-                await b.wait_for(
-                    lambda m, enabled=enabled: (
-                        m["type"] == "GuiUpdateMessage"
-                        and m["uuid"] == uuid
-                        and m["updates"].get("value") is enabled
-                    ),
-                    timeout_s=3.0,
-                    after_s=t,
-                )
+                await b.wait_for(is_gui_value(uuid, enabled), timeout_s=3.0, after_s=t)
                 live.wait(
                     lambda enabled=enabled: (
                         (s := live.runtime.snapshot) is not None

@@ -18,6 +18,8 @@ from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from control.description import load_description
 from webapp.runtime import Runtime, ServeSettings
 from webapp.tasks import TaskRunner
@@ -140,3 +142,16 @@ class LiveSystem:
             finally:
                 self.loop.call_soon_threadsafe(self.loop.stop)
                 self.thread.join(5.0)
+
+
+def port(live: LiveSystem) -> int:
+    """The port the live system's viewer serves on."""
+    assert live.viewer is not None
+    return live.viewer.port
+
+
+def target(live: LiveSystem) -> np.ndarray:
+    """The runtime's tip target [m], from its newest snapshot."""
+    snap = live.runtime.snapshot
+    assert snap is not None
+    return np.array(snap.state.target_position_m)

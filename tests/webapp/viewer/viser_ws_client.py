@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 import msgspec
+import numpy as np
 import viser
 import viser._messages as vm
 import websockets
@@ -32,6 +33,32 @@ def decode_frame(data: bytes) -> list[Msg]:
         data[16 : 16 + zstd_size], max_output_size=raw_size
     )
     return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def is_position(name: str, p: np.ndarray, tol_m: float = 1e-4) -> Callable[[Msg], bool]:
+    """A `wait_for` predicate: node `name` moved to within `tol_m` [m] of `p`."""
+
+    def pred(m: Msg) -> bool:
+        return (
+            m["type"] == "SetPositionMessage"
+            and m["name"] == name
+            and float(np.linalg.norm(np.array(m["position"]) - p)) < tol_m
+        )
+
+    return pred
+
+
+def is_gui_value(uuid: str, value: object) -> Callable[[Msg], bool]:
+    """A `wait_for` predicate: widget `uuid` was set to `value` (compared with `is`)."""
+
+    def pred(m: Msg) -> bool:
+        return (
+            m["type"] == "GuiUpdateMessage"
+            and m["uuid"] == uuid
+            and m["updates"].get("value") is value
+        )
+
+    return pred
 
 
 class BrowserClient:
