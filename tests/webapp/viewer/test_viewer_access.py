@@ -171,7 +171,9 @@ def test_with_a_token_a_browser_commands_only_after_typing_it(live: LiveSystem) 
                 note = await a.wait_for(notification("Operator token"), 3.0, after_s=t2)
                 assert note["props"]["body"].startswith("accepted")
                 await a.drag(name, [tuple(goal)])  # type: ignore[list-item]
-                live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "the target", 3.0)
+                # The drag's reachability check runs on the planner thread, which may still be
+                # busy with the start-up workspace on a loaded machine (seen: > 3 s in CI).
+                live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "the target", 10.0)
 
         asyncio.run(scenario())
     finally:
