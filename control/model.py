@@ -174,9 +174,10 @@ class Robot:
         """
         model, data = self.model, self.data
         xi, xi_dot, Jm, Jm_dot = self.chain.evaluate(q, q_dot)
-        M = pin.crba(model, data, xi)  # also places the joints (data.oMi)
+        # The WORLD convention also places the joints (data.oMi) and fills the world joint
+        # Jacobians (data.J), so no computeJointJacobians pass is needed for J_tip.
+        M = pin.crba(model, data, xi, pin.Convention.WORLD)
         h_xi = pin.rnea(model, data, xi, xi_dot, Jm_dot @ q_dot)  # B_ξ J̇m q̇ + c_ξ + g_ξ
-        pin.computeJointJacobians(model, data, xi)
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         J_tip = pin.getFrameJacobian(model, data, self._tip_frame, world)[:3] @ Jm
         p_tip = pin.updateFramePlacement(model, data, self._tip_frame).translation

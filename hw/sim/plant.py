@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.description import RobotDescription
+from control.linalg import solve
 from control.model import Robot
 from hw.sim.config import MEASURED_CHAMBER_MATRIX, PlantConfig, plant_description
 from hw.sim.scene import Scene, default_scene
@@ -115,13 +116,13 @@ class SimPlant:
         at_top = q[0] <= 0.0 and q_dot[0] <= 0.0
         at_bottom = q[0] >= self._stroke and q_dot[0] >= 0.0
         if at_top or at_bottom:
-            arm = np.linalg.solve(B[1:, 1:], tau[1:])
+            arm = solve(B[1:, 1:], tau[1:])
             reaction = float(B[0, 1:] @ arm) - tau[0]
             if (at_top and reaction > 0.0) or (at_bottom and reaction < 0.0):
                 q_ddot = np.zeros_like(tau)
                 q_ddot[1:] = arm
                 return q_ddot
-        return np.linalg.solve(B, tau)
+        return solve(B, tau)
 
     def _bend_limit(self, q: Array, tau: Array) -> None:
         """Strain stiffening beyond `bend_limit_rad`: keeps every segment well short of the

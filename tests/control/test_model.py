@@ -455,3 +455,16 @@ def test_stiffness_and_damping_from_description(arm: Robot) -> None:
     ]
     np.testing.assert_array_equal(d.K, np.diag(k))
     np.testing.assert_array_equal(d.D, np.diag(damp))
+
+
+def test_forward_terms_equal_the_full_update(arm: Robot, rng: np.random.Generator) -> None:
+    """The simulator's lean pass (CRBA in the WORLD convention, no separate Jacobian pass)
+    gives the same B, c + g, tip Jacobian and tip position as `update`."""
+    for q in _test_qs(arm, rng, 10):
+        q_dot = rng.normal(0.0, 0.5, arm.nq)
+        B, h, J_tip, p_tip = arm.forward_terms(q, q_dot)
+        full = arm.update(q, q_dot)
+        np.testing.assert_allclose(B, full.dynamics.B, atol=1e-12)
+        np.testing.assert_allclose(h, full.dynamics.c + full.dynamics.g, atol=1e-10)
+        np.testing.assert_allclose(J_tip, full.J_tip, atol=1e-12)
+        np.testing.assert_allclose(p_tip, full.T_world_tip[:3, 3], atol=1e-12)
