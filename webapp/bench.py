@@ -58,6 +58,7 @@ def run_bench(
     loop_seconds: float = 10.0,
     progress: Any = None,
     only: tuple[str, ...] = PARTS,
+    realtime: bool = True,
 ) -> dict[str, Any]:
     """The benchmark figures of the parts in `only`, as one JSON-ready dict."""
     from webapp.bench_loop import bench_control_step, bench_loop
@@ -87,9 +88,9 @@ def run_bench(
         out["control_step_us"] = bench_control_step(robot)
     if "loop" in only:
         say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
-        out["loop"] = bench_loop(robot, 500.0, loop_seconds)
+        out["loop"] = bench_loop(robot, 500.0, loop_seconds, realtime)
         say(f"control loop at 1 kHz for {loop_seconds / 2:g} s…")
-        out["loop_1khz"] = bench_loop(robot, 1000.0, loop_seconds / 2)
+        out["loop_1khz"] = bench_loop(robot, 1000.0, loop_seconds / 2, realtime)
     if "api" in only:
         from webapp.bench_api import bench_api_state
 
@@ -97,7 +98,7 @@ def run_bench(
             f"GET /api/state against sopra serve with 4 viewer clients: {loop_seconds:g} s "
             f"without, then {loop_seconds:g} s with load (start-up and workspace first)…"
         )
-        api = bench_api_state(loop_seconds)
+        api = bench_api_state(loop_seconds, realtime=realtime)
         out["api_state_rps"] = api["rps"]
         out["api_state"] = api
     return out

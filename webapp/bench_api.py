@@ -216,7 +216,9 @@ async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, A
 
 
 @contextlib.contextmanager
-def served(robot: str, rate_hz: float | None = None) -> Iterator[tuple[int, int, int]]:
+def served(
+    robot: str, rate_hz: float | None = None, realtime: bool = True
+) -> Iterator[tuple[int, int, int]]:
     """`sopra serve` (simulated plant) on free ports, ready (arm held, workspace computed):
     yields (pid, API port, viewer port); SIGTERM afterwards."""
     api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
@@ -225,6 +227,8 @@ def served(robot: str, rate_hz: float | None = None) -> Iterator[tuple[int, int,
     cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
     if rate_hz is not None:
         cmd += ["--rate", str(rate_hz)]
+    if not realtime:
+        cmd.append("--no-realtime")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         _wait_live(proc, api_port)
@@ -238,13 +242,16 @@ def served(robot: str, rate_hz: float | None = None) -> Iterator[tuple[int, int,
             proc.wait()
 
 
-def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict[str, Any]:
+def bench_api_state(
+    seconds: float = 10.0, rate_hz: float | None = None, realtime: bool = True
+) -> dict[str, Any]:
     """Start `sopra serve` (simulated plant), connect 4 viewer clients, measure the phases.
 
     Returns `rps` and the loop's deadline miss fraction without load, at full load and paced,
     and the rises in percentage points (`miss_rise_pp`, `miss_rise_paced_pp`)."""
-    with served("benchapi", rate_hz) as (_pid, api_port, viser_port):
+    with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port):
         result = asyncio.run(_phases(api_port, viser_port, seconds))
+        scheduling = json.loads(_request(api_port, "/api/state")[1])["loop"]["scheduling"]
     load = result["load"]
     rps = load["requests"] / load["seconds"]
     rise_pp = 100.0 * (result["loaded"]["fraction"] - result["idle"]["fraction"])
@@ -257,6 +264,7 @@ def bench_api_state(seconds: float = 10.0, rate_hz: float | None = None) -> dict
         "latency_ms_p50": load["latency_ms_p50"],
         "latency_ms_p99": load["latency_ms_p99"],
         "loop_rate_hz": rate_hz,
+        "loop_scheduling": scheduling,
         "miss_fraction_idle": result["idle"]["fraction"],
         "miss_fraction_loaded": result["loaded"]["fraction"],
         "miss_rise_pp": rise_pp,

@@ -3,14 +3,19 @@
 `control_step_us`: estimator update + model + controller + allocation for one frame, in
 process. `loop`: the real `ControlLoop` on asyncio against a `sopra bridge sim` process over
 Zenoh, holding the tip, for a given time and rate; misses and timing as the loop counts them.
+Beside it, in the same minute, the machine's own floor: a bare process that only sleeps to
+the same ticks at the same priority and counts misses by the same rule (`bare_ticks`). On
+these VMs even a lone SCHED_FIFO sleeper sometimes wakes 2–15 ms late.
 """
 
 from __future__ import annotations
 
 import asyncio
+import multiprocessing as mp
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -27,6 +32,7 @@ from hw.sim.plant import SimPlant
 from webapp.bench_zenoh import _free_port
 from webapp.control_loop import ControlLoop
 from webapp.lockstep import frame_bodies
+from webapp.scheduling import NOT_ASKED, raise_thread_priority
 
 
 def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
@@ -56,7 +62,47 @@ def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
     return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
 
 
-async def _run_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, Any]:
+def bare_ticks(
+    rate_hz: float, seconds: float, realtime: bool, ready: Callable[[], None] = lambda: None
+) -> dict[str, Any]:
+    """Sleep to each tick of `rate_hz` for `seconds`, doing nothing else; misses counted as
+    `ControlLoop` counts them (woke after the next tick was due, skipped ticks included).
+    `ready()` is called just before the first tick."""
+    scheduling = raise_thread_priority()[0] if realtime else NOT_ASKED
+    ready()
+    period = round(1e9 / rate_hz)
+    clock = time.monotonic_ns
+    next_tick = clock() + period
+    end_ns = next_tick + round(seconds * 1e9)
+    steps = misses = 0
+    worst_ns = 0
+    while next_tick < end_ns:
+        remaining = next_tick - clock()
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        woke = clock()
+        worst_ns = max(worst_ns, woke - next_tick)
+        steps += 1
+        next_tick += period
+        if woke > next_tick:
+            skipped = (woke - next_tick) // period
+            misses += 1 + skipped
+            steps += skipped
+            next_tick += skipped * period
+    return {
+        "scheduling": scheduling,
+        "steps": steps,
+        "misses": misses,
+        "deadline_miss_fraction": misses / steps if steps else 0.0,
+        "worst_lateness_us": worst_ns / 1e3,
+    }
+
+
+def _bare_ticks_child(rate_hz: float, seconds: float, realtime: bool, out: Any) -> None:
+    out.send(bare_ticks(rate_hz, seconds, realtime, ready=lambda: out.send("ready")))
+
+
+async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool) -> dict[str, Any]:
     loop = asyncio.get_running_loop()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     keys = Keys("benchloop")
@@ -78,7 +124,11 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, A
     )
     try:
         control = ControlLoop(
-            Controller(robot), Estimator(robot.description), link, rate_hz=rate_hz
+            Controller(robot),
+            Estimator(robot.description),
+            link,
+            rate_hz=rate_hz,
+            realtime=realtime,
         )
         task = asyncio.create_task(control.run())
         deadline = time.monotonic() + 20
@@ -87,11 +137,18 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, A
                 raise RuntimeError("the simulated bridge sent no mocap frames")
             await asyncio.sleep(0.05)
         await asyncio.sleep(0.5)
-        control.stats.__post_init__()  # measure from here: connected and holding
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=False)
+        floor = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
+        floor.start()
+        await asyncio.to_thread(parent.recv)  # "ready": from now the child ticks
+        control.stats.reset()  # measure from here: connected and holding
         await asyncio.sleep(seconds)
         control.stop()
         await task
         summary = control.stats.summary()
+        bare = await asyncio.to_thread(parent.recv)
+        await asyncio.to_thread(floor.join, 5.0)
     finally:
         bridge.terminate()
         try:
@@ -99,9 +156,12 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, A
         except subprocess.TimeoutExpired:
             bridge.kill()
         link.close()
-    return {"rate_hz": rate_hz, "seconds": seconds, **summary}
+    return {"rate_hz": rate_hz, "seconds": seconds, **summary, "bare_ticks": bare}
 
 
-def bench_loop(robot: Robot, rate_hz: float, seconds: float) -> dict[str, Any]:
-    """Run the served control loop for `seconds` at `rate_hz` and return its statistics."""
-    return asyncio.run(_run_loop(robot, rate_hz, seconds))
+def bench_loop(
+    robot: Robot, rate_hz: float, seconds: float, realtime: bool = True
+) -> dict[str, Any]:
+    """Run the served control loop for `seconds` at `rate_hz` and return its statistics
+    (`realtime`: the loop's thread asks for SCHED_FIFO, as in `sopra serve`)."""
+    return asyncio.run(_run_loop(robot, rate_hz, seconds, realtime))

@@ -71,7 +71,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.seconds <= 0:
         raise UsageError("--seconds must be > 0")
     only = tuple(args.only) if args.only else PARTS
-    result = run_bench(robot, loop_seconds=args.seconds, progress=_stderr, only=only)
+    result = run_bench(
+        robot,
+        loop_seconds=args.seconds,
+        progress=_stderr,
+        only=only,
+        realtime=not args.no_realtime,
+    )
     if args.json:
         print(json.dumps(result))
         return 0
@@ -102,7 +108,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"{api['errors']} errors)"
         )
         print(
-            f"  loop deadline misses: {api['miss_fraction_idle']:.2%} without the load, "
+            f"  loop ({api['loop_scheduling']}) deadline misses: "
+            f"{api['miss_fraction_idle']:.2%} without the load, "
             f"{api['miss_fraction_loaded']:.2%} at full load ({api['miss_rise_pp']:+.2f} points), "
             f"{api['miss_fraction_paced']:.2%} at {api['paced_rps']:,.0f} requests/s "
             f"({api['miss_rise_paced_pp']:+.2f} points)"
@@ -111,12 +118,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for key in ("loop", "loop_1khz"):
             lp = result[key]
             print(
-                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s: "
+                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s, {lp['scheduling']}: "
                 f"deadline_miss_fraction {lp['deadline_miss_fraction']:.4%} "
                 f"({lp['misses']} of {lp['steps']}); compute p50 {lp['compute_us']['p50']:.0f} µs, "
                 f"p99 {lp['compute_us']['p99']:.0f} µs; start lateness p99 "
                 f"{lp['lateness_us']['p99']:.0f} µs; mocap→command p50 "
                 f"{lp['mocap_to_command_us']['p50']:.0f} µs"
+            )
+            bare = lp["bare_ticks"]
+            print(
+                f"{'':17} machine floor, a bare process ticking beside it ({bare['scheduling']}): "
+                f"{bare['deadline_miss_fraction']:.4%} ({bare['misses']} of {bare['steps']}; "
+                f"worst wake-up {bare['worst_lateness_us'] / 1e3:.1f} ms late)"
             )
     return 0
 
@@ -156,6 +169,15 @@ def cmd_bench_soak(args: argparse.Namespace) -> int:
             )
     print(f"  request errors: {result['errors']}")
     return 0
+
+
+def _realtime_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="keep the control loop's thread under normal scheduling (by default it asks the "
+        "OS for SCHED_FIFO, which needs root or CAP_SYS_NICE, and runs normally without)",
+    )
 
 
 def _zenoh_flags(parser: argparse.ArgumentParser, connect: str | None, listen: str | None) -> None:
@@ -335,6 +357,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         zenoh_connect=zenoh.connect,
         sim=not args.no_sim,
         rate_hz=args.rate,
+        realtime=not args.no_realtime,
         robot=args.robot,
         config_path=args.config,
         data_dir=args.data_dir,
@@ -489,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viser-port", type=int, default=8080, metavar="PORT", help="default 8080")
     p.add_argument("--no-sim", action="store_true", help="use real bridges, start no simulator")
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
+    _realtime_flag(p)
     p.add_argument(
         "--token",
         default=None,
@@ -579,6 +603,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["model", "fk", "plant", "zenoh", "control", "loop", "api"],
         help="run only these parts (repeatable; default all)",
     )
+    _realtime_flag(p)
     p.set_defaults(func=cmd_bench)
 
     bridge = sub.add_parser("bridge", help="run a hardware bridge process")

@@ -5,7 +5,7 @@ current reference, publish `valves/cmd` (seq +1 every step, so gaps show lost co
 and every few ticks `telemetry/state`. Timing is measured from the clock, not assumed:
 compute time per step, start lateness against the schedule, misses (a step that ends after
 the next tick is due; skipped ticks count too) and the latency from the frame's arrival to
-the command's publication.
+the command's publication (on the step that took the frame).
 
 Watchdogs (issue 7). "Fresh" mocap is a frame with a new `seq` that the estimator took; a
 frame repeated with the same seq (a frozen mocap system) does not count. The frame period is
@@ -42,6 +42,7 @@ from control.trajectories import Trajectory
 from hw.link import Link
 from hw.messages import TelemetryState, ValveCommand, as_floats
 from webapp.lockstep import frame_bodies
+from webapp.scheduling import NOT_ASKED, raise_thread_priority
 
 Array = NDArray[np.float64]
 SPIN_S = 0.0012
@@ -62,6 +63,12 @@ class LoopStats:
     window: int = 20000
 
     def __post_init__(self) -> None:
+        self.scheduling = "not running"
+        """How the loop's thread is scheduled (set by `ControlLoop.run`)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the timings and counters (measure from now)."""
         self.compute_us: deque[float] = deque(maxlen=self.window)
         self.lateness_us: deque[float] = deque(maxlen=self.window)
         self.latency_us: deque[float] = deque(maxlen=self.window)
@@ -80,6 +87,7 @@ class LoopStats:
             }
 
         return {
+            "scheduling": self.scheduling,
             "steps": self.steps,
             "misses": self.misses,
             "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
@@ -102,6 +110,7 @@ class ControlLoop:
         stale_safe_s: float = 0.5,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         hold_periods: float = 3.0,
+        realtime: bool = True,
     ) -> None:
         if not 1.0 <= rate_hz <= 2000.0:
             raise ValueError(f"control rate must be in [1, 2000] Hz, got {rate_hz}")
@@ -116,6 +125,8 @@ class ControlLoop:
         self.hold_periods = hold_periods
         """No fresh mocap for more than this many frame periods: hold the last pressures."""
         self.clock_ns = clock_ns
+        self.realtime = realtime
+        """`run()` asks for SCHED_FIFO on its thread (see `webapp.scheduling`)."""
         self.stats = LoopStats()
         self.seq = 0
         self.gripper_closed = False
@@ -198,6 +209,17 @@ class ControlLoop:
     async def run(self) -> None:
         """Tick at `rate_hz` until `stop()`."""
         self._run_loop = asyncio.get_running_loop()
+        restore: Callable[[], None] = lambda: None  # noqa: E731
+        if self.realtime:
+            self.stats.scheduling, restore = raise_thread_priority()
+        else:
+            self.stats.scheduling = NOT_ASKED
+        try:
+            await self._ticks()
+        finally:
+            restore()
+
+    async def _ticks(self) -> None:
         period = self.period_ns
         next_tick = self.clock_ns()
         while not self._stop.is_set():
@@ -225,13 +247,14 @@ class ControlLoop:
                 next_tick += skipped * period
             await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick
 
-    def _take_frame(self, now_ns: int) -> None:
+    def _take_frame(self, now_ns: int) -> bool:
+        """Feed the newest frame to the estimator; True when it was fresh and taken."""
         latest = self.link.latest_mocap
         if latest is None:
-            return
+            return False
         frame, arrival = latest
         if frame.seq == self._last_seq_used:
-            return  # nothing new, or a frozen source repeating its frame: not fresh
+            return False  # nothing new, or a frozen source repeating its frame: not fresh
         self._last_seq_used = frame.seq
         bodies = frame_bodies(frame)
         last = self.estimator.estimate
@@ -244,7 +267,7 @@ class ControlLoop:
                 est = self.estimator.update(frame.seq, frame.t_ns, bodies)
                 last = None
         if est is None:
-            return
+            return False
         if last is not None and est.seq > last.seq and self._frame_arrival_ns:
             self._intervals_ns.append((arrival - self._frame_arrival_ns) / (est.seq - last.seq))
             if len(self._intervals_ns) >= MIN_INTERVALS:
@@ -252,6 +275,7 @@ class ControlLoop:
                 median_s = statistics.median(self._intervals_ns) * 1e-9
                 self._period_s = min(max(median_s, 1e-4), self.stale_safe_s / self.hold_periods)
         self._frame_arrival_ns = arrival
+        return True
 
     def frame_period_s(self) -> float:
         """Mocap frame period, the median of recent arrival intervals per seq step [s]."""
@@ -299,7 +323,7 @@ class ControlLoop:
 
     def step(self, now_ns: int) -> None:
         """One control period."""
-        self._take_frame(now_ns)
+        fresh = self._take_frame(now_ns)
         est = self.estimator.estimate
         age = self.frame_age_s(now_ns)
         pressure = np.zeros(self.controller.robot.n_channels)
@@ -348,7 +372,7 @@ class ControlLoop:
         self.link.publish_valve_command(cmd)
         if self.on_command is not None:
             self.on_command(cmd)
-        if ran and self._frame_arrival_ns:
+        if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
         self.last_command = cmd
         self.mode, self.faults = mode, faults

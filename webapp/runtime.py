@@ -58,6 +58,8 @@ class ServeSettings:
     zenoh_connect: tuple[str, ...] = ()
     sim: bool = True
     rate_hz: float = 200.0
+    realtime: bool = True
+    """The control thread asks for SCHED_FIFO (see `webapp.scheduling`)."""
     robot: str = "arm0"
     config_path: Path | None = None
     data_dir: Path = Path("sopra-data")
@@ -161,7 +163,11 @@ class Runtime:
             self.link.start()
             controller = Controller(self.robot)
             self.control = ControlLoop(
-                controller, Estimator(self.description), self.link, rate_hz=self.settings.rate_hz
+                controller,
+                Estimator(self.description),
+                self.link,
+                rate_hz=self.settings.rate_hz,
+                realtime=self.settings.realtime,
             )
             self.control.on_telemetry = self._on_telemetry
             self.control.on_command = lambda cmd: self.recorder.record("valves/cmd", cmd)

@@ -122,4 +122,11 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     rt = doc["zenoh_roundtrip_us"]
     assert rt["baseline_p50"] > 0 and rt["baseline_p99"] >= rt["baseline_p50"]
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
+    for key, rate_hz in (("loop", 500.0), ("loop_1khz", 1000.0)):
+        loop, bare = doc[key], doc[key]["bare_ticks"]
+        assert loop["rate_hz"] == rate_hz and loop["scheduling"] == bare["scheduling"]
+        # The floor process ticked over the same window as the loop (±10 %).
+        assert abs(bare["steps"] / loop["steps"] - 1.0) <= 0.10, (loop, bare)
+        assert 0.0 <= bare["deadline_miss_fraction"] <= 1.0
+    assert doc["api_state"]["loop_scheduling"] == doc["loop"]["scheduling"]
     assert "…" in result.stderr  # progress goes to stderr

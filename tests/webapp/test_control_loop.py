@@ -208,6 +208,7 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             steps1, t1 = h.loop.stats.steps, time.monotonic()
             received = h.observer.snapshot()
             summary = h.loop.stats.summary()
+            policy_running = os.sched_getscheduler(0)  # the loop runs on this thread
             modes = h.modes()
             safe_cmds = [s for s in h.loop.steps_seen if s.mode == "safe"]
 
@@ -229,6 +230,13 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
         assert len(window) >= (steps1 - steps0) - summary["misses"] - 2
         assert summary["compute_us"]["p50"] > 0
         assert summary["mocap_to_command_us"]["p50"] > 0
+        # The loop's thread runs under SCHED_FIFO while it ticks (or says why not), and gets
+        # its normal policy back when the loop ends.
+        if summary["scheduling"].startswith("SCHED_FIFO"):
+            assert policy_running == os.SCHED_FIFO
+        else:
+            assert summary["scheduling"].startswith("SCHED_OTHER (SCHED_FIFO refused")
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
         assert modes == ["safe", "holding"], modes
         assert safe_cmds and all(s.faults == ["no mocap estimate"] for s in safe_cmds)
         first_safe_seqs = {s.seq for s in safe_cmds}
@@ -530,3 +538,20 @@ def test_valve_bridge_loss_latches_the_safe_state(
     assert runtime.reset()
     stepper.tick()
     assert stepper.loop.mode == "holding" and stepper.loop.faults == []
+
+
+def test_mocap_to_command_latency_counts_each_fresh_frame_once(stepper: Stepper) -> None:
+    """The latency is taken on the step that computed from a new frame; steps that reuse
+    it (loop faster than mocap) or see it repeated (same seq) add no sample."""
+    latency = stepper.loop.stats.latency_us
+    n = len(latency)
+    stepper.tick(frame=False)  # no new frame: the controller runs on the last one
+    assert len(latency) == n
+    stepper.tick(repeat=True)  # the same seq again
+    assert len(latency) == n
+    stepper.now_ns += 5_000_000
+    stepper.frame()
+    stepper.now_ns += 1_200_000  # the step runs 1.2 ms after the frame arrived
+    stepper.loop.step(stepper.now_ns)
+    assert len(latency) == n + 1
+    assert latency[-1] == pytest.approx(1200.0)

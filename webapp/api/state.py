@@ -38,6 +38,7 @@ class LoopSummaryCache:
             stats = control.stats
             copy = (
                 stats.window,
+                stats.scheduling,
                 stats.steps,
                 stats.misses,
                 list(stats.compute_us),
@@ -57,6 +58,7 @@ class LoopSummaryCache:
 
 def _summary(
     window: int,
+    scheduling: str,
     steps: int,
     misses: int,
     compute_us: list[float],
@@ -64,7 +66,7 @@ def _summary(
     latency_us: list[float],
 ) -> dict[str, Any]:
     stats = LoopStats(window)
-    stats.steps, stats.misses = steps, misses
+    stats.scheduling, stats.steps, stats.misses = scheduling, steps, misses
     stats.compute_us.extend(compute_us)
     stats.lateness_us.extend(lateness_us)
     stats.latency_us.extend(latency_us)
