@@ -11,6 +11,7 @@ these VMs even a lone SCHED_FIFO sleeper sometimes wakes 2–15 ms late.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import multiprocessing as mp
 import subprocess
 import sys
@@ -33,6 +34,9 @@ from webapp.bench_zenoh import _free_port
 from webapp.control_loop import ControlLoop
 from webapp.lockstep import frame_bodies
 from webapp.scheduling import NOT_ASKED, raise_thread_priority
+
+COINCIDENCE_NS = 10_000_000
+"""A loop miss this close to a miss of the bare ticking process counts as the machine's [ns]."""
 
 
 def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
@@ -76,6 +80,7 @@ def bare_ticks(
     end_ns = next_tick + round(seconds * 1e9)
     steps = misses = 0
     worst_ns = 0
+    miss_at_ns: list[int] = []
     while next_tick < end_ns:
         remaining = next_tick - clock()
         if remaining > 0:
@@ -87,6 +92,7 @@ def bare_ticks(
         if woke > next_tick:
             skipped = (woke - next_tick) // period
             misses += 1 + skipped
+            miss_at_ns.append(woke)
             steps += skipped
             next_tick += skipped * period
     return {
@@ -95,7 +101,19 @@ def bare_ticks(
         "misses": misses,
         "deadline_miss_fraction": misses / steps if steps else 0.0,
         "worst_lateness_us": worst_ns / 1e3,
+        "miss_at_ns": miss_at_ns,
     }
+
+
+def misses_beside(events: list[tuple[int, int]], floor_ns: list[int], window_ns: int) -> int:
+    """Ticks missed in `events` (time, ticks) within `window_ns` of a miss in `floor_ns`."""
+    floor = sorted(floor_ns)
+    total = 0
+    for at_ns, ticks in events:
+        i = bisect.bisect_left(floor, at_ns - window_ns)
+        if i < len(floor) and floor[i] <= at_ns + window_ns:
+            total += ticks
+    return total
 
 
 def _bare_ticks_child(rate_hz: float, seconds: float, realtime: bool, out: Any) -> None:
@@ -147,8 +165,14 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         control.stop()
         await task
         summary = control.stats.summary()
+        events = list(control.stats.miss_events)
         bare = await asyncio.to_thread(parent.recv)
         await asyncio.to_thread(floor.join, 5.0)
+        # A stall of the machine delays both processes' wake-ups by the same amount, so their
+        # misses land within a few ms of each other; the rest is the loop's own.
+        shared = misses_beside(events, bare.pop("miss_at_ns"), COINCIDENCE_NS)
+        summary["misses_with_floor"] = shared
+        summary["own_miss_fraction"] = (summary["misses"] - shared) / max(summary["steps"], 1)
     finally:
         bridge.terminate()
         try:

@@ -74,6 +74,8 @@ class LoopStats:
         self.latency_us: deque[float] = deque(maxlen=self.window)
         self.steps = 0
         self.misses = 0
+        self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
+        """(clock_ns at the late step's end, ticks missed there) of recent misses."""
 
     def summary(self) -> dict[str, Any]:
         def pct(values: deque[float]) -> dict[str, float | None]:
@@ -243,6 +245,7 @@ class ControlLoop:
             if end > next_tick:  # ended after the next tick was due: a miss (plus skips)
                 skipped = (end - next_tick) // period
                 self.stats.misses += 1 + skipped
+                self.stats.miss_events.append((end, 1 + skipped))
                 self.stats.steps += skipped
                 next_tick += skipped * period
             await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick

@@ -1,0 +1,28 @@
+"""The loop bench's machine floor: the bare ticking process and the coincidence count."""
+
+from __future__ import annotations
+
+from webapp.bench_loop import bare_ticks, misses_beside
+
+
+def test_misses_beside_counts_ticks_of_events_near_a_floor_miss() -> None:
+    ms = 1_000_000
+    events = [(100 * ms, 3), (200 * ms, 1), (305 * ms, 2)]
+    floor = [98 * ms, 312 * ms, 500 * ms]
+    # 100 ms is 2 ms from a floor miss, 305 ms is 7 ms from one, 200 ms is far from all.
+    assert misses_beside(events, floor, 10 * ms) == 3 + 2
+    assert misses_beside(events, floor, 5 * ms) == 3
+    assert misses_beside(events, [], 10 * ms) == 0
+    assert misses_beside([], floor, 10 * ms) == 0
+
+
+def test_bare_ticks_ticks_at_the_rate_and_reports_its_misses() -> None:
+    calls: list[str] = []
+    result = bare_ticks(200.0, 0.5, realtime=False, ready=lambda: calls.append("ready"))
+    assert calls == ["ready"]
+    assert 95 <= result["steps"] <= 101  # 0.5 s at 200 Hz, skipped ticks included
+    # One time per late wake-up; a wake-up that skipped ticks counts them all as misses.
+    assert len(result["miss_at_ns"]) <= result["misses"]
+    assert (result["misses"] == 0) == (not result["miss_at_ns"])
+    assert result["scheduling"].startswith("SCHED_OTHER")
+    assert result["worst_lateness_us"] >= 0.0
