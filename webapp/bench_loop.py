@@ -33,7 +33,7 @@ from hw.sim.plant import SimPlant
 from webapp.bench_zenoh import _free_port
 from webapp.control_loop import ControlLoop
 from webapp.lockstep import frame_bodies
-from webapp.scheduling import NOT_ASKED, raise_thread_priority
+from webapp.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
 
 COINCIDENCE_NS = 10_000_000
 """A loop miss this close to a miss of the bare ticking process counts as the machine's [ns]."""
@@ -125,7 +125,8 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     keys = Keys("benchloop")
     link = Link(ZenohSettings(listen=(endpoint,)), keys, robot.n_channels, loop)
-    link.start()
+    with spawning_at(enabled=realtime) as link_scheduling:  # as `sopra serve` opens it
+        link.start()
     bridge = subprocess.Popen(
         [
             sys.executable,
@@ -160,6 +161,7 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         floor = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
         floor.start()
         await asyncio.to_thread(parent.recv)  # "ready": from now the child ticks
+        control.stats.link_scheduling = link_scheduling
         control.stats.reset()  # measure from here: connected and holding
         await asyncio.sleep(seconds)
         control.stop()

@@ -118,7 +118,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for key in ("loop", "loop_1khz"):
             lp = result[key]
             print(
-                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s, {lp['scheduling']}: "
+                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s, {lp['scheduling']} "
+                f"(Zenoh threads {lp['link_scheduling']}): "
                 f"deadline_miss_fraction {lp['deadline_miss_fraction']:.4%} "
                 f"({lp['misses']} of {lp['steps']}); compute p50 {lp['compute_us']['p50']:.0f} µs, "
                 f"p99 {lp['compute_us']['p99']:.0f} µs; start lateness p99 "
@@ -220,6 +221,15 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
     from hw.sim.bridge import BridgeSettings, SimBridge
     from hw.sim.config import PlantConfig
 
+    if args.parent_pid is not None:
+        from webapp.lifetime import end_with_parent
+
+        try:
+            if not end_with_parent(args.parent_pid):
+                _stderr(f"sopra bridge sim: parent {args.parent_pid} is gone; not starting")
+                return 1
+        except OSError as exc:
+            raise UsageError(f"--parent-pid: {exc}") from None
     description = load_description(args.config)
     try:
         base = PlantConfig.exact() if args.exact else PlantConfig()
@@ -627,6 +637,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--valve-timeout", type=float, default=0.1, metavar="S", help="watchdog (default 0.1 s)"
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    p.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        metavar="PID",
+        help="stop when process PID (our parent) ends, even by kill -9 (Linux; sopra serve "
+        "passes its own)",
+    )
     p.add_argument(
         "--exact", action="store_true", help="no mismatch, friction or noise (plant = model)"
     )

@@ -65,6 +65,8 @@ class LoopStats:
     def __post_init__(self) -> None:
         self.scheduling = "not running"
         """How the loop's thread is scheduled (set by `ControlLoop.run`)."""
+        self.link_scheduling = NOT_ASKED
+        """How the link's Zenoh threads were started (set by whoever opened the link)."""
         self.reset()
 
     def reset(self) -> None:
@@ -90,6 +92,7 @@ class LoopStats:
 
         return {
             "scheduling": self.scheduling,
+            "link_scheduling": self.link_scheduling,
             "steps": self.steps,
             "misses": self.misses,
             "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,

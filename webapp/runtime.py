@@ -41,6 +41,7 @@ from hw.sim.scene import default_scene
 from webapp.control_loop import ControlLoop
 from webapp.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.recording import Recorder
+from webapp.scheduling import spawning_at
 
 Array = NDArray[np.float64]
 ARM_BODIES = {"mount", "stage", "tip"}
@@ -160,7 +161,9 @@ class Runtime:
                 on_mocap=lambda frame, _t: self.recorder.record("mocap/frame", frame),
                 on_valve_state=lambda state, _t: self.recorder.record("valves/state", state),
             )
-            self.link.start()
+            # Zenoh's threads start with the first session: they inherit FIFO below the loop.
+            with spawning_at(enabled=self.settings.realtime) as link_scheduling:
+                self.link.start()
             controller = Controller(self.robot)
             self.control = ControlLoop(
                 controller,
@@ -169,6 +172,7 @@ class Runtime:
                 rate_hz=self.settings.rate_hz,
                 realtime=self.settings.realtime,
             )
+            self.control.stats.link_scheduling = link_scheduling
             self.control.on_telemetry = self._on_telemetry
             self.control.on_command = lambda cmd: self.recorder.record("valves/cmd", cmd)
             self.control.on_fault = lambda fault, raised: self.event(

@@ -6,18 +6,26 @@ soon as its sleep ends, ahead of every normal thread, instead of letting it queu
 them; without the privilege (CAP_SYS_NICE, or root) it stays under SCHED_OTHER and says so.
 The loop sleeps every tick (a miss moves the next tick past the step's end), so a FIFO
 thread never holds a CPU for more than one step at a time.
+
+The Zenoh threads of the loop's process get SCHED_FIFO too, below the loop: their callbacks
+take the GIL to decode mocap and valve state, and a normal thread preempted while holding it
+(by the bridge process, say) would stall the loop behind it — priority inversion through the
+GIL. Threads inherit the policy of the thread that creates them, so the link's session is
+opened inside `spawning_at(LINK_PRIORITY)`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 NOT_ASKED = "SCHED_OTHER (real-time scheduling not asked for)"
 """The label of a loop run with `realtime=False`."""
 CONTROL_PRIORITY = 50
 """SCHED_FIFO priority of the control thread (1–99; threaded IRQs run at 50 too)."""
+LINK_PRIORITY = 10
+"""SCHED_FIFO priority of the Zenoh threads in the loop's process (below the loop)."""
 
 
 def raise_thread_priority(priority: int = CONTROL_PRIORITY) -> tuple[str, Callable[[], None]]:
@@ -40,3 +48,18 @@ def raise_thread_priority(priority: int = CONTROL_PRIORITY) -> tuple[str, Callab
             os.sched_setscheduler(0, *previous)
 
     return f"SCHED_FIFO {priority}", restore
+
+
+@contextlib.contextmanager
+def spawning_at(priority: int = LINK_PRIORITY, enabled: bool = True) -> Iterator[str]:
+    """Threads created inside (e.g. Zenoh's, when the first session opens) inherit SCHED_FIFO
+    `priority`; the calling thread gets its policy back afterwards. Yields the label
+    (`NOT_ASKED`, changing nothing, when not `enabled`)."""
+    if not enabled:
+        yield NOT_ASKED
+        return
+    label, restore = raise_thread_priority(priority)
+    try:
+        yield label
+    finally:
+        restore()

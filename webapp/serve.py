@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import signal
 import socket
 import sqlite3
@@ -41,13 +42,15 @@ class _Server(uvicorn.Server):
 
 
 def start_sim_bridge(settings: ServeSettings) -> subprocess.Popen[bytes]:
-    """`sopra bridge sim` connected to the server's first listen endpoint."""
+    """`sopra bridge sim` connected to the server's first listen endpoint; it ends
+    when this process ends, even by kill -9 (`webapp.lifetime`). Linux signals the child when
+    the *thread* that started it ends: call this from the thread that serves to the end."""
     listen = settings.zenoh_listen[0] if settings.zenoh_listen else None
     if listen is None:
         raise ValueError("the simulated bridge needs the server to listen (--zenoh-listen)")
     endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
     cmd = [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", settings.robot]
-    cmd += ["--zenoh-connect", endpoint]
+    cmd += ["--zenoh-connect", endpoint, "--parent-pid", str(os.getpid())]
     if settings.config_path is not None:
         cmd += ["--config", str(settings.config_path)]
     return subprocess.Popen(cmd)

@@ -204,3 +204,56 @@ def test_busy_api_port_is_one_clear_error() -> None:
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert f"127.0.0.1:{busy}" in lines[0] and "--api-port" in lines[0]
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in path.read_text().split()] if path.exists() else []
+
+
+def _running(pid: int) -> bool:
+    """The process exists and has not exited (a zombie waits only to be reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_kill9_of_the_server_ends_its_simulator_too() -> None:
+    """After kill -9 of `sopra serve` its `sopra bridge sim` child does not live on (an
+    orphaned simulator would keep publishing mocap beside the next server's)."""
+    ports = [_free_port() for _ in range(3)]
+    proc = subprocess.Popen(
+        [
+            *[sys.executable, "-m", "webapp.cli", "serve", "--robot", "orphantest"],
+            *["--api-port", str(ports[0]), "--viser-port", str(ports[1])],
+            *["--zenoh-listen", f"tcp/127.0.0.1:{ports[2]}"],
+            *["--data-dir", tempfile.mkdtemp()],
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    bridge = None
+    try:
+        deadline = time.monotonic() + 60
+        while not (kids := _children(proc.pid)):
+            assert proc.poll() is None and time.monotonic() < deadline, "no simulator started"
+            time.sleep(0.1)
+        bridge = kids[0]
+        time.sleep(1.0)  # the simulator is past its start-up
+        assert _running(bridge)
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 5.0
+        while _running(bridge) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(bridge), "the simulator lives on after its server was killed"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if bridge is not None and _running(bridge):
+            os.kill(bridge, signal.SIGKILL)

@@ -125,6 +125,7 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     for key, rate_hz in (("loop", 500.0), ("loop_1khz", 1000.0)):
         loop, bare = doc[key], doc[key]["bare_ticks"]
         assert loop["rate_hz"] == rate_hz and loop["scheduling"] == bare["scheduling"]
+        assert loop["link_scheduling"].startswith("SCHED_")
         # The floor process ticked over the same window as the loop (±10 %).
         assert abs(bare["steps"] / loop["steps"] - 1.0) <= 0.10, (loop, bare)
         assert 0.0 <= bare["deadline_miss_fraction"] <= 1.0
@@ -133,3 +134,11 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         assert loop["own_miss_fraction"] == pytest.approx(own)
     assert doc["api_state"]["loop_scheduling"] == doc["loop"]["scheduling"]
     assert "…" in result.stderr  # progress goes to stderr
+
+
+def test_bridge_with_a_parent_pid_that_is_not_its_parent_does_not_start() -> None:
+    """`--parent-pid` names the process the simulator ends with; if that is not (any more)
+    its parent, it was orphaned before it started and must not run."""
+    result = sopra("bridge", "sim", "--parent-pid", "1", "--zenoh-connect", "tcp/127.0.0.1:9")
+    assert result.returncode == 1, result.stderr
+    assert "parent 1 is gone; not starting" in result.stderr

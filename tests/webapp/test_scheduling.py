@@ -10,7 +10,7 @@ from typing import TypeVar
 
 import pytest
 
-from webapp.scheduling import raise_thread_priority
+from webapp.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
 
 T = TypeVar("T")
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux only")
@@ -66,3 +66,25 @@ def test_refusal_is_reported_and_changes_nothing() -> None:
     assert label.startswith("SCHED_OTHER (SCHED_FIFO refused: ")
     assert "Invalid argument" in label
     assert policy == os.SCHED_OTHER
+
+
+def test_threads_started_inside_spawning_at_inherit_its_policy() -> None:
+    def body() -> tuple[str, int, int]:
+        with spawning_at(priority=10) as label:
+            child = _in_thread(lambda: os.sched_getscheduler(0))  # e.g. Zenoh's runtime
+        return label, child, os.sched_getscheduler(0)
+
+    label, child, after = _in_thread(body)
+    if _fifo_permitted():
+        assert (label, child) == ("SCHED_FIFO 10", os.SCHED_FIFO)
+    else:
+        assert child == os.SCHED_OTHER
+    assert after == os.SCHED_OTHER  # the opener itself is back to normal
+
+
+def test_spawning_at_disabled_changes_nothing() -> None:
+    def body() -> tuple[str, int]:
+        with spawning_at(enabled=False) as label:
+            return label, _in_thread(lambda: os.sched_getscheduler(0))
+
+    assert _in_thread(body) == (NOT_ASKED, os.SCHED_OTHER)

@@ -39,6 +39,7 @@ class LoopSummaryCache:
             copy = (
                 stats.window,
                 stats.scheduling,
+                stats.link_scheduling,
                 stats.steps,
                 stats.misses,
                 list(stats.compute_us),
@@ -59,6 +60,7 @@ class LoopSummaryCache:
 def _summary(
     window: int,
     scheduling: str,
+    link_scheduling: str,
     steps: int,
     misses: int,
     compute_us: list[float],
@@ -66,7 +68,8 @@ def _summary(
     latency_us: list[float],
 ) -> dict[str, Any]:
     stats = LoopStats(window)
-    stats.scheduling, stats.steps, stats.misses = scheduling, steps, misses
+    stats.scheduling, stats.link_scheduling = scheduling, link_scheduling
+    stats.steps, stats.misses = steps, misses
     stats.compute_us.extend(compute_us)
     stats.lateness_us.extend(lateness_us)
     stats.latency_us.extend(latency_us)

@@ -54,7 +54,8 @@ def test_state_has_every_telemetry_field_and_loop_stats(http: httpx.Client) -> N
     assert loop["steps"] > 0
     assert {"misses", "deadline_miss_fraction", "compute_us", "lateness_us"} <= set(loop)
     # The served loop asked for real-time scheduling; the answer is shown either way.
-    assert loop["scheduling"].startswith(("SCHED_FIFO ", "SCHED_OTHER (SCHED_FIFO refused"))
+    for key in ("scheduling", "link_scheduling"):
+        assert loop[key].startswith(("SCHED_FIFO ", "SCHED_OTHER (SCHED_FIFO refused")), loop
 
 
 def test_scene_lists_table_object_and_containers(http: httpx.Client) -> None:
