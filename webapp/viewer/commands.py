@@ -18,14 +18,21 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import viser
 from numpy.typing import NDArray
 
 from webapp.recording import as_client
 from webapp.runtime import Runtime
+from webapp.viewer.viewer_access import lease_client
 
 log = logging.getLogger(__name__)
 VIEWER_CLIENT = "viewer"
-"""The recorder's label of commands from the 3D view."""
+"""The recorder's label of commands from the 3D view when the browser is not known."""
+
+
+def recorded_as(client: viser.ClientHandle | None) -> str:
+    """The recorder's label of a browser's commands: its lease client `viewer-<n>`."""
+    return VIEWER_CLIENT if client is None else lease_client(client.client_id)
 
 
 class Commands:
@@ -58,13 +65,16 @@ class Commands:
             return self._in_flight.get(key, 0) == 0 and state_t_ns > self._applied_ns.get(key, 0)
 
     # --- requests ---------------------------------------------------------------------------
-    def call(self, key: str, fn: Callable[..., Any], *args: Any) -> bool:
-        """Run `fn(*args)` on the loop (errors become runtime events); False if it is gone."""
+    def call(
+        self, key: str, fn: Callable[..., Any], *args: Any, client: str = VIEWER_CLIENT
+    ) -> bool:
+        """Run `fn(*args)` on the loop (errors become runtime events), recorded as sent by
+        `client`; False if the loop is gone."""
         self._begin(key)
 
         def job() -> None:
             try:
-                with as_client(VIEWER_CLIENT):
+                with as_client(client):
                     fn(*args)
             finally:
                 self._end(key)
@@ -81,6 +91,7 @@ class Commands:
         self,
         position_m: NDArray[np.float64],
         on_done: Callable[[concurrent.futures.Future[None]], None],
+        client: str = VIEWER_CLIENT,
     ) -> bool:
         """Ask for a new tip target [m] (reachability checked); `on_done(future)` runs on the
         loop thread once the runtime accepted or refused it. False if it could not be sent."""
@@ -91,7 +102,7 @@ class Commands:
         target = np.array(position_m, dtype=float)
 
         async def labelled() -> None:
-            with as_client(VIEWER_CLIENT):
+            with as_client(client):
                 await self.runtime.set_target(target)
 
         try:

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from hw.messages import TelemetryState
 from webapp.runtime import UnreachableTargetError
-from webapp.viewer.commands import Commands
+from webapp.viewer.commands import Commands, recorded_as
 
 Array = NDArray[np.float64]
 GIZMO_NAME = "/target"
@@ -143,7 +143,7 @@ class TargetGizmo:
                 error = f"internal error: {exc!r}"
             self.results.put(TargetResult(position, final, error, client))
 
-        if not self.commands.set_target(position, done):
+        if not self.commands.set_target(position, done, client=recorded_as(client)):
             self.results.put(TargetResult(position, final, "server not running", client))
 
     # --- the viewer's update thread ---------------------------------------------------------

@@ -28,7 +28,7 @@ from control.model import Robot
 from hw.messages import TelemetryState
 from webapp.runtime import Runtime, Snapshot
 from webapp.viewer.arm_view import ArmView
-from webapp.viewer.commands import Commands
+from webapp.viewer.commands import Commands, recorded_as
 from webapp.viewer.objects_view import ObjectsView
 from webapp.viewer.panels import Panels
 from webapp.viewer.pick_plan import ReachChecker, plan_pick_place
@@ -249,11 +249,13 @@ class Viewer:
 
     def on_reset(self, client: viser.ClientHandle | None) -> None:
         if self._permitted(client, "Reset"):
-            self.commands.call("reset", self.runtime.reset)
+            self.commands.call("reset", self.runtime.reset, client=recorded_as(client))
 
     def on_prismatic(self, enabled: bool, client: viser.ClientHandle | None) -> None:
         if self._permitted(client, "Prismatic joint"):
-            self.commands.call("prismatic", self.runtime.set_prismatic, enabled)
+            self.commands.call(
+                "prismatic", self.runtime.set_prismatic, enabled, client=recorded_as(client)
+            )
             return
         snapshot = self.runtime.snapshot
         if snapshot is not None:  # the box back to what the arm does
@@ -303,7 +305,7 @@ class Viewer:
         if runner is None:
             _notify(client, "Tasks", "no task runner on this server", "red")
             return
-        if self.commands.call("task", runner.submit, kind, spec):
+        if self.commands.call("task", runner.submit, kind, spec, client=recorded_as(client)):
             _notify(client, "Task", what, "blue")
 
 

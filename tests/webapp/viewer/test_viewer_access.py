@@ -19,6 +19,8 @@ import viser._messages as vm
 from viewer_live_system import LiveSystem, port, target
 from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
+from webapp.recording import read_recording, recording_files
+
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[3]
 TOKEN = "viewer-test-token"
@@ -34,10 +36,20 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSystem]:
         live.stop()
 
 
+@pytest.fixture(scope="module")
+def home(system: LiveSystem) -> np.ndarray:
+    """The target the arm held at start-up: well inside the workspace."""
+    return target(system)
+
+
 @pytest.fixture
-def live(system: LiveSystem) -> Iterator[LiveSystem]:
-    """The system with the lease free before and after (as if it had lapsed)."""
+def live(system: LiveSystem, home: np.ndarray) -> Iterator[LiveSystem]:
+    """The system with the lease free before and after (as if it had lapsed), the target back
+    at `home` (each test drags 1 cm from the target: without this the offsets add up and a
+    later drag leaves the workspace)."""
     free_lease(system)
+    system.run(system.runtime.set_target(home))
+    system.wait(lambda: np.allclose(target(system), home, atol=1e-6), "the home target", 10.0)
     yield system
     free_lease(system)
 
@@ -205,3 +217,47 @@ def test_share_url_stays_off(live: LiveSystem) -> None:
         if "request_share_url" in path.read_text() or "get_share_url" in path.read_text()
     ]
     assert callers == []
+
+
+def test_a_browsers_commands_are_recorded_under_its_own_client(
+    live: LiveSystem, tmp_path: Path
+) -> None:
+    """The recorder attributes a drag and a prismatic toggle to the browser's `viewer-<n>`
+    (the id its panel shows), not to a shared "viewer"."""
+    control = live.runtime.control
+    assert control is not None
+    recorder = live.runtime.recorder
+    recorder.start(tmp_path / "rec")
+    try:
+
+        async def scenario() -> str:
+            async with BrowserClient(port(live)) as a:
+                a_id = await my_client_id(a)
+                name = await a.node_name("TransformControlsMessage")
+                goal = target(live) + np.array([0.0, 0.01, 0.0])
+                await a.drag(name, [tuple(goal)])  # type: ignore[list-item]
+                # Reachability is checked on the planner thread (busy with the start-up
+                # workspace for a few seconds on a loaded machine).
+                live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "the target", 10.0)
+                box = await a.gui_uuid("Prismatic joint")
+                for enabled in (False, True):  # and back, for the module's other tests
+                    await a.send(vm.GuiUpdateMessage(box, {"value": enabled}))
+                    live.wait(
+                        lambda e=enabled: control.controller.prismatic_enabled is e,
+                        f"prismatic {enabled}",
+                        3.0,
+                    )
+                return a_id
+
+        a_id = asyncio.run(scenario())
+    finally:
+        recorder.close()
+    (path,) = recording_files(tmp_path / "rec")
+    clients = {
+        (m.data["msg"]["command"], m.data["msg"]["client"])
+        for m in read_recording(path, {"commands"})
+    }
+    assert re.fullmatch(r"viewer-\d+", a_id)
+    assert ("set_target", a_id) in clients
+    assert ("set_prismatic", a_id) in clients
+    assert all(client != "viewer" for _, client in clients), clients

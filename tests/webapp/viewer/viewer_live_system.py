@@ -115,7 +115,12 @@ class LiveSystem:
         while not pred():
             if time.monotonic() > deadline:
                 log = self.bridge_log.read_text(errors="replace")[-2000:]
-                raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{log}")
+                events = [f"{e.kind}: {e.detail}" for e in list(self.runtime.events)[-8:]]
+                gizmo = self.viewer.gizmo.status if self.viewer is not None else "-"
+                raise AssertionError(
+                    f"timed out after {timeout_s} s waiting for {what}\nmode {self.mode()}; "
+                    f"gizmo status {gizmo!r}; last events {events}\n{log}"
+                )
             time.sleep(0.01)
 
     def stop(self) -> None:
