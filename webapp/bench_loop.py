@@ -35,6 +35,8 @@ from webapp.control_loop import ControlLoop
 from webapp.lockstep import frame_bodies
 from webapp.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
 
+FLOOR_START_S = 30.0
+"""The bare ticking process must start (and, after its run, report) within this [s]."""
 COINCIDENCE_NS = 10_000_000
 """A loop miss this close to a miss of the bare ticking process counts as the machine's [ns]."""
 
@@ -120,6 +122,19 @@ def _bare_ticks_child(rate_hz: float, seconds: float, realtime: bool, out: Any) 
     out.send(bare_ticks(rate_hz, seconds, realtime, ready=lambda: out.send("ready")))
 
 
+def covered_fraction(floor_ns: list[int], window_ns: int, span_ns: int) -> float:
+    """Share of a run of `span_ns` within `window_ns` of some time in `floor_ns`: how many
+    of the loop's misses `misses_beside` would count if they fell at random times."""
+    covered, end = 0, None
+    for t in sorted(floor_ns):
+        lo, hi = t - window_ns, t + window_ns
+        if end is not None and lo < end:
+            lo = end  # overlaps the previous window: count only the new part
+        covered += max(0, hi - lo)
+        end = hi if end is None else max(end, hi)
+    return min(1.0, covered / span_ns) if span_ns > 0 else 0.0
+
+
 async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool) -> dict[str, Any]:
     loop = asyncio.get_running_loop()
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -141,6 +156,7 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         ],
         stderr=subprocess.DEVNULL,
     )
+    floor: Any = None
     try:
         control = ControlLoop(
             Controller(robot),
@@ -160,7 +176,8 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         parent, child = ctx.Pipe(duplex=False)
         floor = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
         floor.start()
-        await asyncio.to_thread(parent.recv)  # "ready": from now the child ticks
+        child.close()  # the child's end lives in the child: its death is EOF here
+        await _receive(parent, FLOOR_START_S)  # "ready": from now the child ticks
         control.stats.link_scheduling = link_scheduling
         control.stats.reset()  # measure from here: connected and holding
         await asyncio.sleep(seconds)
@@ -168,14 +185,20 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         await task
         summary = control.stats.summary()
         events = list(control.stats.miss_events)
-        bare = await asyncio.to_thread(parent.recv)
-        await asyncio.to_thread(floor.join, 5.0)
+        bare = await _receive(parent, FLOOR_START_S)
         # A stall of the machine delays both processes' wake-ups by the same amount, so their
         # misses land within a few ms of each other; the rest is the loop's own.
-        shared = misses_beside(events, bare.pop("miss_at_ns"), COINCIDENCE_NS)
+        floor_ns = bare.pop("miss_at_ns")
+        shared = misses_beside(events, floor_ns, COINCIDENCE_NS)
         summary["misses_with_floor"] = shared
+        chance = covered_fraction(floor_ns, COINCIDENCE_NS, round(seconds * 1e9))
+        summary["misses_with_floor_by_chance"] = summary["misses"] * chance
         summary["own_miss_fraction"] = (summary["misses"] - shared) / max(summary["steps"], 1)
     finally:
+        if floor is not None:
+            floor.join(5.0)
+            if floor.is_alive():
+                floor.kill()
         bridge.terminate()
         try:
             bridge.wait(5)
@@ -183,6 +206,20 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
             bridge.kill()
         link.close()
     return {"rate_hz": rate_hz, "seconds": seconds, **summary, "bare_ticks": bare}
+
+
+async def _receive(conn: Any, timeout_s: float) -> Any:
+    """The next object from the floor process; RuntimeError if it died or said nothing."""
+
+    def get() -> Any:
+        if not conn.poll(timeout_s):
+            raise RuntimeError(f"the bare ticking process sent nothing in {timeout_s:g} s")
+        try:
+            return conn.recv()
+        except EOFError:
+            raise RuntimeError("the bare ticking process died") from None
+
+    return await asyncio.to_thread(get)
 
 
 def bench_loop(

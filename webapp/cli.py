@@ -131,7 +131,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"{'':17} machine floor, a bare process ticking beside it ({bare['scheduling']}): "
                 f"{bare['deadline_miss_fraction']:.4%} ({bare['misses']} of {bare['steps']}; "
                 f"worst wake-up {bare['worst_lateness_us'] / 1e3:.1f} ms late); the loop's "
-                f"misses within 10 ms of one of those: {lp['misses_with_floor']}, the rest "
+                f"misses within 10 ms of one of those: {lp['misses_with_floor']} (by chance "
+                f"~{lp['misses_with_floor_by_chance']:.1f}), the rest "
                 f"{lp['own_miss_fraction']:.4%}"
             )
     return 0

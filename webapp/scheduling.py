@@ -4,14 +4,19 @@ On a 2-core machine the loop shares the CPUs with the bridge, Zenoh's threads an
 `sopra serve`) the API and viewer. Under SCHED_FIFO the kernel runs the loop's thread as
 soon as its sleep ends, ahead of every normal thread, instead of letting it queue behind
 them; without the privilege (CAP_SYS_NICE, or root) it stays under SCHED_OTHER and says so.
-The loop sleeps every tick (a miss moves the next tick past the step's end), so a FIFO
-thread never holds a CPU for more than one step at a time.
+The loop sleeps until its next tick after every step (a miss moves that tick past the
+step's end), so it yields the CPU every period; only a step that takes nearly a whole period
+keeps it busy, and then the kernel's real-time throttling (95 % per CPU) still leaves the
+rest to normal threads. The loop's policy is not inherited (SCHED_RESET_ON_FORK): threads
+and processes it starts run normally.
 
 The Zenoh threads of the loop's process get SCHED_FIFO too, below the loop: their callbacks
 take the GIL to decode mocap and valve state, and a normal thread preempted while holding it
 (by the bridge process, say) would stall the loop behind it — priority inversion through the
 GIL. Threads inherit the policy of the thread that creates them, so the link's session is
-opened inside `spawning_at(LINK_PRIORITY)`.
+opened inside `spawning_at(LINK_PRIORITY)`. Zenoh's thread pools belong to the process and
+start with its first session: if another session opened earlier, they keep its policy. The
+API, viewer and planner threads stay normal and still share the GIL with the loop.
 """
 
 from __future__ import annotations
@@ -22,23 +27,28 @@ from collections.abc import Callable, Iterator
 
 NOT_ASKED = "SCHED_OTHER (real-time scheduling not asked for)"
 """The label of a loop run with `realtime=False`."""
-CONTROL_PRIORITY = 50
-"""SCHED_FIFO priority of the control thread (1–99; threaded IRQs run at 50 too)."""
+CONTROL_PRIORITY = 49
+"""SCHED_FIFO priority of the control thread (1–99): just below threaded IRQs (50), so the
+network interrupts that bring mocap in can still preempt it."""
 LINK_PRIORITY = 10
 """SCHED_FIFO priority of the Zenoh threads in the loop's process (below the loop)."""
 
 
-def raise_thread_priority(priority: int = CONTROL_PRIORITY) -> tuple[str, Callable[[], None]]:
-    """Put the calling thread under SCHED_FIFO `priority` if permitted.
+def raise_thread_priority(
+    priority: int = CONTROL_PRIORITY, inherited: bool = False
+) -> tuple[str, Callable[[], None]]:
+    """Put the calling thread under SCHED_FIFO `priority` if permitted; threads and processes
+    it creates inherit that only if `inherited` (else SCHED_RESET_ON_FORK).
 
-    Returns a label for reports ("SCHED_FIFO 50", or "SCHED_OTHER (…why…)") and a function
+    Returns a label for reports ("SCHED_FIFO 49", or "SCHED_OTHER (…why…)") and a function
     that restores the thread's previous policy (a no-op when nothing changed).
     """
     if not hasattr(os, "sched_setscheduler"):
         return "SCHED_OTHER (no real-time scheduling on this OS)", lambda: None
     previous = (os.sched_getscheduler(0), os.sched_getparam(0))
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        policy = os.SCHED_FIFO if inherited else os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
+        os.sched_setscheduler(0, policy, os.sched_param(priority))
     except OSError as exc:  # EPERM without CAP_SYS_NICE, or a container that forbids it
         return f"SCHED_OTHER (SCHED_FIFO refused: {exc.strerror})", lambda: None
 
@@ -58,7 +68,7 @@ def spawning_at(priority: int = LINK_PRIORITY, enabled: bool = True) -> Iterator
     if not enabled:
         yield NOT_ASKED
         return
-    label, restore = raise_thread_priority(priority)
+    label, restore = raise_thread_priority(priority, inherited=True)
     try:
         yield label
     finally:

@@ -50,7 +50,9 @@ def start_sim_bridge(settings: ServeSettings) -> subprocess.Popen[bytes]:
         raise ValueError("the simulated bridge needs the server to listen (--zenoh-listen)")
     endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
     cmd = [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", settings.robot]
-    cmd += ["--zenoh-connect", endpoint, "--parent-pid", str(os.getpid())]
+    cmd += ["--zenoh-connect", endpoint]
+    if sys.platform.startswith("linux"):  # PR_SET_PDEATHSIG; elsewhere SIGTERM stops it
+        cmd += ["--parent-pid", str(os.getpid())]
     if settings.config_path is not None:
         cmd += ["--config", str(settings.config_path)]
     return subprocess.Popen(cmd)

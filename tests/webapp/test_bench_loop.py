@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from webapp.bench_loop import bare_ticks, misses_beside
+import pytest
+
+from webapp.bench_loop import bare_ticks, covered_fraction, misses_beside
 
 
 def test_misses_beside_counts_ticks_of_events_near_a_floor_miss() -> None:
@@ -20,9 +22,18 @@ def test_bare_ticks_ticks_at_the_rate_and_reports_its_misses() -> None:
     calls: list[str] = []
     result = bare_ticks(200.0, 0.5, realtime=False, ready=lambda: calls.append("ready"))
     assert calls == ["ready"]
-    assert 95 <= result["steps"] <= 101  # 0.5 s at 200 Hz, skipped ticks included
-    # One time per late wake-up; a wake-up that skipped ticks counts them all as misses.
-    assert len(result["miss_at_ns"]) <= result["misses"]
-    assert (result["misses"] == 0) == (not result["miss_at_ns"])
+    # 0.5 s at 200 Hz = 100 ticks; a late last wake-up may add the ticks it skipped.
+    assert 100 <= result["steps"] <= 100 + result["misses"]
+    assert len(result["miss_at_ns"]) <= result["misses"] <= result["steps"]
     assert result["scheduling"].startswith("SCHED_OTHER")
     assert result["worst_lateness_us"] >= 0.0
+
+
+def test_covered_fraction_merges_overlapping_windows() -> None:
+    ms = 1_000_000
+    # Windows ±10 ms around 100, 105 (overlapping: 90–115) and 500 ms (490–510) of 1 s.
+    assert covered_fraction([105 * ms, 100 * ms, 500 * ms], 10 * ms, 1000 * ms) == (
+        pytest.approx((25 + 20) / 1000)
+    )
+    assert covered_fraction([], 10 * ms, 1000 * ms) == 0.0
+    assert covered_fraction([t * ms for t in range(0, 1000, 5)], 10 * ms, 1000 * ms) == 1.0

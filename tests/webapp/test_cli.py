@@ -130,6 +130,7 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         assert abs(bare["steps"] / loop["steps"] - 1.0) <= 0.10, (loop, bare)
         assert 0.0 <= bare["deadline_miss_fraction"] <= 1.0
         assert 0 <= loop["misses_with_floor"] <= loop["misses"]
+        assert 0.0 <= loop["misses_with_floor_by_chance"] <= loop["misses"]
         own = (loop["misses"] - loop["misses_with_floor"]) / loop["steps"]
         assert loop["own_miss_fraction"] == pytest.approx(own)
     assert doc["api_state"]["loop_scheduling"] == doc["loop"]["scheduling"]

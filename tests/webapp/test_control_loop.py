@@ -233,7 +233,7 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
         # The loop's thread runs under SCHED_FIFO while it ticks (or says why not), and gets
         # its normal policy back when the loop ends.
         if summary["scheduling"].startswith("SCHED_FIFO"):
-            assert policy_running == os.SCHED_FIFO
+            assert policy_running & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
         else:
             assert summary["scheduling"].startswith("SCHED_OTHER (SCHED_FIFO refused")
         assert os.sched_getscheduler(0) == os.SCHED_OTHER

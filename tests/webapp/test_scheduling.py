@@ -36,21 +36,23 @@ def _fifo_permitted() -> bool:
     return _in_thread(probe)
 
 
-def test_fifo_for_this_thread_only_and_restored() -> None:
-    def body() -> tuple[str, int, int]:
+def test_fifo_for_this_thread_only_not_inherited_and_restored() -> None:
+    def body() -> tuple[str, int, int, int]:
         label, restore = raise_thread_priority(20)
         during = os.sched_getscheduler(0)
+        child = _in_thread(lambda: os.sched_getscheduler(0))  # e.g. a bridge started by a test
         restore()
-        return label, during, os.sched_getscheduler(0)
+        return label, during, child, os.sched_getscheduler(0)
 
     main_before = os.sched_getscheduler(0)
-    label, during, after = _in_thread(body)
+    label, during, child, after = _in_thread(body)
     if _fifo_permitted():
         assert label == "SCHED_FIFO 20"
-        assert during == os.SCHED_FIFO
+        assert during == os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
     else:
         assert label.startswith("SCHED_OTHER (SCHED_FIFO refused:")
         assert during == os.SCHED_OTHER
+    assert child == os.SCHED_OTHER
     assert after == os.SCHED_OTHER
     assert os.sched_getscheduler(0) == main_before  # the calling thread only
 

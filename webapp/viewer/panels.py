@@ -31,7 +31,7 @@ class PanelActions(Protocol):
     """What the panel's widgets ask for (called on viser's threads)."""
 
     def on_prismatic(self, enabled: bool, client: viser.ClientHandle | None) -> None: ...
-    def on_estop(self) -> None: ...
+    def on_estop(self, client: viser.ClientHandle | None) -> None: ...
     def on_reset(self, client: viser.ClientHandle | None) -> None: ...
     def on_trajectory(self, shape: str, client: viser.ClientHandle | None) -> None: ...
     def on_pick_place(self, client: viser.ClientHandle | None) -> None: ...
@@ -106,9 +106,9 @@ class Panels:
         actions = self.actions
 
         @self.estop.on_click
-        async def _(_: viser.GuiEvent) -> None:
+        async def _(event: viser.GuiEvent) -> None:
             # On viser's loop, no thread-pool hop: the request is queued at once.
-            actions.on_estop()
+            actions.on_estop(event.client)
 
         @self.reset.on_click
         async def _(event: viser.GuiEvent) -> None:

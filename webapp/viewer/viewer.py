@@ -244,8 +244,9 @@ class Viewer:
         self.panels.show_workspace_note(self.workspace.note)
 
     # --- PanelActions (viser's threads) -----------------------------------------------------
-    def on_estop(self) -> None:
-        self.commands.call("estop", self.runtime.estop)
+    def on_estop(self, client: viser.ClientHandle | None) -> None:
+        # Never refused (no lease, no token), but recorded as the browser that pressed it.
+        self.commands.call("estop", self.runtime.estop, client=recorded_as(client))
 
     def on_reset(self, client: viser.ClientHandle | None) -> None:
         if self._permitted(client, "Reset"):

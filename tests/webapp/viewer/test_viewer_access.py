@@ -222,8 +222,8 @@ def test_share_url_stays_off(live: LiveSystem) -> None:
 def test_a_browsers_commands_are_recorded_under_its_own_client(
     live: LiveSystem, tmp_path: Path
 ) -> None:
-    """The recorder attributes a drag and a prismatic toggle to the browser's `viewer-<n>`
-    (the id its panel shows), not to a shared "viewer"."""
+    """The recorder attributes a drag, a prismatic toggle, an e-stop and a reset to the
+    browser's `viewer-<n>` (the id its panel shows), not to a shared "viewer"."""
     control = live.runtime.control
     assert control is not None
     recorder = live.runtime.recorder
@@ -247,6 +247,10 @@ def test_a_browsers_commands_are_recorded_under_its_own_client(
                         f"prismatic {enabled}",
                         3.0,
                     )
+                await a.click("E-STOP")
+                live.wait(lambda: control.estop, "the e-stop to latch", 3.0)
+                await a.click("Reset")  # this browser holds the lease since its drag
+                live.wait(lambda: not control.estop, "the re-arm", 5.0)
                 return a_id
 
         a_id = asyncio.run(scenario())
@@ -260,4 +264,5 @@ def test_a_browsers_commands_are_recorded_under_its_own_client(
     assert re.fullmatch(r"viewer-\d+", a_id)
     assert ("set_target", a_id) in clients
     assert ("set_prismatic", a_id) in clients
+    assert ("estop", a_id) in clients and ("reset", a_id) in clients
     assert all(client != "viewer" for _, client in clients), clients
