@@ -6,7 +6,10 @@ reading every frame. Phase 1 measures the loop's deadline misses for `seconds` w
 load (the baseline); phase 2 the same with a load generator in another process sending
 `GET /api/state` as fast as the server answers over keep-alive connections (its capacity);
 phase 3 with the requests paced at 1000/s. Reported: requests/s, and the miss fraction in
-each phase (from the loop's own counters, read before and after each phase).
+each phase (from the loop's own counters, read before and after each phase) beside the
+machine's floor in the same phase (`webapp.bench_loop.FloorProcess` ticking at the loop's
+rate and priority): a 10 s phase at 200 Hz has 2000 ticks, so one 100 ms stall of the VM is
+already a point.
 
 The load generator speaks bare HTTP/1.1 on asyncio streams: an HTTP client library would
 cost more CPU per request than the server on these 2 cores and measure itself instead.
@@ -28,12 +31,17 @@ from typing import Any
 
 import msgspec
 
+from webapp.bench_loop import FloorProcess, floor_misses
+from webapp.runtime import ServeSettings
+
 VIEWER_CLIENTS = 4
 PACED_RPS = 1000.0
 """The issue's load figure: misses are also measured with the requests paced at this rate."""
 CONNECTIONS = 8
 """Concurrent keep-alive connections of the load generator."""
 START_TIMEOUT_S = 60.0
+FLOOR_SLACK_S = 10.0
+"""The floor process ticks this much longer than the three phases (start-ups, joins) [s]."""
 
 
 def _free_port() -> int:
@@ -170,7 +178,17 @@ def _miss_fraction(before: tuple[int, int], after: tuple[int, int]) -> dict[str,
     return {"steps": steps, "misses": misses, "fraction": misses / steps if steps else 0.0}
 
 
-async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, Any]:
+def _floor_fraction(
+    events: list[tuple[int, int]], window: tuple[int, int], rate_hz: float
+) -> float:
+    """Miss fraction of the bare ticking process over a phase's (start, end) [ns]."""
+    ticks = (window[1] - window[0]) * 1e-9 * rate_hz
+    return floor_misses(events, *window) / ticks if ticks > 0 else 0.0
+
+
+async def _phases(
+    api_port: int, viser_port: int, seconds: float, rate_hz: float, realtime: bool
+) -> dict[str, Any]:
     stop = asyncio.Event()
     received: list[int] = []
     clients = [
@@ -183,25 +201,41 @@ async def _phases(api_port: int, viser_port: int, seconds: float) -> dict[str, A
             for c in clients:
                 if c.done():
                     c.result()  # raises the client's error
-        before = await asyncio.to_thread(_loop_counters, api_port)
-        await asyncio.sleep(seconds)
-        idle = _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
-        frames_idle = len(received)
-
-        async def phase(rate_rps: float | None) -> tuple[dict[str, Any], dict[str, Any]]:
-            ctx = mp.get_context("spawn")
-            parent, child = ctx.Pipe(duplex=False)
-            args = (api_port, seconds, CONNECTIONS, rate_rps, child)
-            gen = ctx.Process(target=_load_process, args=args)
-            gen.start()
-            await asyncio.sleep(0.5)  # the generator's interpreter starts before counting
+        # The machine's own floor over all phases, at the loop's rate and priority.
+        floor = FloorProcess(rate_hz, 3 * seconds + FLOOR_SLACK_S, realtime)
+        try:
+            await floor.start()
             before = await asyncio.to_thread(_loop_counters, api_port)
-            load = await asyncio.to_thread(parent.recv)
-            await asyncio.to_thread(gen.join, 10)
-            return load, _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
+            t_idle = time.monotonic_ns()
+            await asyncio.sleep(seconds)
+            idle = _miss_fraction(before, await asyncio.to_thread(_loop_counters, api_port))
+            windows = {"idle": (t_idle, time.monotonic_ns())}
+            frames_idle = len(received)
 
-        load, loaded = await phase(None)
-        paced_load, paced = await phase(PACED_RPS)
+            async def phase(
+                name: str, rate_rps: float | None
+            ) -> tuple[dict[str, Any], dict[str, Any]]:
+                ctx = mp.get_context("spawn")
+                parent, child = ctx.Pipe(duplex=False)
+                args = (api_port, seconds, CONNECTIONS, rate_rps, child)
+                gen = ctx.Process(target=_load_process, args=args)
+                gen.start()
+                await asyncio.sleep(0.5)  # the generator's interpreter starts before counting
+                before = await asyncio.to_thread(_loop_counters, api_port)
+                t0 = time.monotonic_ns()
+                load = await asyncio.to_thread(parent.recv)
+                await asyncio.to_thread(gen.join, 10)
+                after = await asyncio.to_thread(_loop_counters, api_port)
+                windows[name] = (t0, time.monotonic_ns())
+                return load, _miss_fraction(before, after)
+
+            load, loaded = await phase("loaded", None)
+            paced_load, paced = await phase("paced", PACED_RPS)
+            events = (await floor.result())["miss_events"]
+        finally:
+            floor.close()
+        for name, result in (("idle", idle), ("loaded", loaded), ("paced", paced)):
+            result["floor_fraction"] = _floor_fraction(events, windows[name], rate_hz)
     finally:
         stop.set()
         await asyncio.gather(*clients, return_exceptions=True)
@@ -249,8 +283,9 @@ def bench_api_state(
 
     Returns `rps` and the loop's deadline miss fraction without load, at full load and paced,
     and the rises in percentage points (`miss_rise_pp`, `miss_rise_paced_pp`)."""
+    loop_hz = rate_hz if rate_hz is not None else ServeSettings.rate_hz  # serve's default
     with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port):
-        result = asyncio.run(_phases(api_port, viser_port, seconds))
+        result = asyncio.run(_phases(api_port, viser_port, seconds, loop_hz, realtime))
         scheduling = json.loads(_request(api_port, "/api/state")[1])["loop"]["scheduling"]
     load = result["load"]
     rps = load["requests"] / load["seconds"]
@@ -271,6 +306,9 @@ def bench_api_state(
         "paced_rps": result["paced_load"]["requests"] / result["paced_load"]["seconds"],
         "miss_fraction_paced": result["paced"]["fraction"],
         "miss_rise_paced_pp": 100.0 * (result["paced"]["fraction"] - result["idle"]["fraction"]),
+        "floor_fraction_idle": result["idle"]["floor_fraction"],
+        "floor_fraction_loaded": result["loaded"]["floor_fraction"],
+        "floor_fraction_paced": result["paced"]["floor_fraction"],
         "steps_idle": result["idle"]["steps"],
         "steps_loaded": result["loaded"]["steps"],
         "viewer_frames_per_client_per_s": result["viewer_frames_per_client_per_s"],

@@ -73,7 +73,8 @@ def bare_ticks(
 ) -> dict[str, Any]:
     """Sleep to each tick of `rate_hz` for `seconds`, doing nothing else; misses counted as
     `ControlLoop` counts them (woke after the next tick was due, skipped ticks included).
-    `ready()` is called just before the first tick."""
+    `ready()` is called just before the first tick. `miss_events`: (wake-up time [ns,
+    monotonic], ticks missed there) of each late wake-up."""
     scheduling = raise_thread_priority()[0] if realtime else NOT_ASKED
     ready()
     period = round(1e9 / rate_hz)
@@ -82,7 +83,7 @@ def bare_ticks(
     end_ns = next_tick + round(seconds * 1e9)
     steps = misses = 0
     worst_ns = 0
-    miss_at_ns: list[int] = []
+    miss_events: list[tuple[int, int]] = []
     while next_tick < end_ns:
         remaining = next_tick - clock()
         if remaining > 0:
@@ -94,7 +95,7 @@ def bare_ticks(
         if woke > next_tick:
             skipped = (woke - next_tick) // period
             misses += 1 + skipped
-            miss_at_ns.append(woke)
+            miss_events.append((woke, 1 + skipped))
             steps += skipped
             next_tick += skipped * period
     return {
@@ -103,7 +104,7 @@ def bare_ticks(
         "misses": misses,
         "deadline_miss_fraction": misses / steps if steps else 0.0,
         "worst_lateness_us": worst_ns / 1e3,
-        "miss_at_ns": miss_at_ns,
+        "miss_events": miss_events,
     }
 
 
@@ -120,6 +121,49 @@ def misses_beside(events: list[tuple[int, int]], floor_ns: list[int], window_ns:
 
 def _bare_ticks_child(rate_hz: float, seconds: float, realtime: bool, out: Any) -> None:
     out.send(bare_ticks(rate_hz, seconds, realtime, ready=lambda: out.send("ready")))
+
+
+class FloorProcess:
+    """`bare_ticks` in its own (spawned) process: `await start()` returns once it ticks,
+    `await result()` when its `seconds` are over; `close()` always (kills a stuck one)."""
+
+    def __init__(self, rate_hz: float, seconds: float, realtime: bool) -> None:
+        self.seconds = seconds
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
+        self._proc.start()
+        child.close()  # the child's end lives in the child: its death is EOF here
+
+    async def start(self) -> None:
+        await self._receive(FLOOR_START_S)  # "ready"
+
+    async def result(self) -> dict[str, Any]:
+        result: dict[str, Any] = await self._receive(self.seconds + FLOOR_START_S)
+        return result
+
+    async def _receive(self, timeout_s: float) -> Any:
+        def get() -> Any:
+            if not self._conn.poll(timeout_s):
+                raise RuntimeError(f"the bare ticking process sent nothing in {timeout_s:g} s")
+            try:
+                return self._conn.recv()
+            except EOFError:
+                raise RuntimeError("the bare ticking process died") from None
+
+        return await asyncio.to_thread(get)
+
+    def close(self) -> None:
+        self._proc.join(5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+        self._conn.close()
+
+
+def floor_misses(events: list[tuple[int, int]], start_ns: int, end_ns: int) -> int:
+    """Ticks missed by the floor process between two monotonic times [ns]."""
+    return sum(ticks for at_ns, ticks in events if start_ns <= at_ns <= end_ns)
 
 
 def covered_fraction(floor_ns: list[int], window_ns: int, span_ns: int) -> float:
@@ -156,7 +200,7 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         ],
         stderr=subprocess.DEVNULL,
     )
-    floor: Any = None
+    floor: FloorProcess | None = None
     try:
         control = ControlLoop(
             Controller(robot),
@@ -172,12 +216,8 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
                 raise RuntimeError("the simulated bridge sent no mocap frames")
             await asyncio.sleep(0.05)
         await asyncio.sleep(0.5)
-        ctx = mp.get_context("spawn")
-        parent, child = ctx.Pipe(duplex=False)
-        floor = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
-        floor.start()
-        child.close()  # the child's end lives in the child: its death is EOF here
-        await _receive(parent, FLOOR_START_S)  # "ready": from now the child ticks
+        floor = FloorProcess(rate_hz, seconds, realtime)
+        await floor.start()
         control.stats.link_scheduling = link_scheduling
         control.stats.reset()  # measure from here: connected and holding
         await asyncio.sleep(seconds)
@@ -185,10 +225,10 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         await task
         summary = control.stats.summary()
         events = list(control.stats.miss_events)
-        bare = await _receive(parent, FLOOR_START_S)
+        bare = await floor.result()
         # A stall of the machine delays both processes' wake-ups by the same amount, so their
         # misses land within a few ms of each other; the rest is the loop's own.
-        floor_ns = bare.pop("miss_at_ns")
+        floor_ns = [at_ns for at_ns, _ in bare.pop("miss_events")]
         shared = misses_beside(events, floor_ns, COINCIDENCE_NS)
         summary["misses_with_floor"] = shared
         chance = covered_fraction(floor_ns, COINCIDENCE_NS, round(seconds * 1e9))
@@ -196,9 +236,7 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         summary["own_miss_fraction"] = (summary["misses"] - shared) / max(summary["steps"], 1)
     finally:
         if floor is not None:
-            floor.join(5.0)
-            if floor.is_alive():
-                floor.kill()
+            floor.close()
         bridge.terminate()
         try:
             bridge.wait(5)
@@ -206,20 +244,6 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
             bridge.kill()
         link.close()
     return {"rate_hz": rate_hz, "seconds": seconds, **summary, "bare_ticks": bare}
-
-
-async def _receive(conn: Any, timeout_s: float) -> Any:
-    """The next object from the floor process; RuntimeError if it died or said nothing."""
-
-    def get() -> Any:
-        if not conn.poll(timeout_s):
-            raise RuntimeError(f"the bare ticking process sent nothing in {timeout_s:g} s")
-        try:
-            return conn.recv()
-        except EOFError:
-            raise RuntimeError("the bare ticking process died") from None
-
-    return await asyncio.to_thread(get)
 
 
 def bench_loop(

@@ -112,7 +112,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"{api['miss_fraction_idle']:.2%} without the load, "
             f"{api['miss_fraction_loaded']:.2%} at full load ({api['miss_rise_pp']:+.2f} points), "
             f"{api['miss_fraction_paced']:.2%} at {api['paced_rps']:,.0f} requests/s "
-            f"({api['miss_rise_paced_pp']:+.2f} points)"
+            f"({api['miss_rise_paced_pp']:+.2f} points); the machine's floor in the same "
+            f"phases {api['floor_fraction_idle']:.2%}, {api['floor_fraction_loaded']:.2%}, "
+            f"{api['floor_fraction_paced']:.2%}"
         )
     if "loop" in result:
         for key in ("loop", "loop_1khz"):

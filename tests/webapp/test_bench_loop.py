@@ -24,7 +24,9 @@ def test_bare_ticks_ticks_at_the_rate_and_reports_its_misses() -> None:
     assert calls == ["ready"]
     # 0.5 s at 200 Hz = 100 ticks; a late last wake-up may add the ticks it skipped.
     assert 100 <= result["steps"] <= 100 + result["misses"]
-    assert len(result["miss_at_ns"]) <= result["misses"] <= result["steps"]
+    events = result["miss_events"]
+    assert sum(ticks for _, ticks in events) == result["misses"] <= result["steps"]
+    assert all(ticks >= 1 for _, ticks in events)
     assert result["scheduling"].startswith("SCHED_OTHER")
     assert result["worst_lateness_us"] >= 0.0
 

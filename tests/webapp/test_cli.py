@@ -133,7 +133,10 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         assert 0.0 <= loop["misses_with_floor_by_chance"] <= loop["misses"]
         own = (loop["misses"] - loop["misses_with_floor"]) / loop["steps"]
         assert loop["own_miss_fraction"] == pytest.approx(own)
-    assert doc["api_state"]["loop_scheduling"] == doc["loop"]["scheduling"]
+    api = doc["api_state"]
+    assert api["loop_scheduling"] == doc["loop"]["scheduling"]
+    for phase in ("idle", "loaded", "paced"):
+        assert 0.0 <= api[f"floor_fraction_{phase}"] <= 1.0
     assert "…" in result.stderr  # progress goes to stderr
 
 
