@@ -31,9 +31,6 @@ from typing import Any
 
 import msgspec
 
-from webapp.bench_loop import FloorProcess, floor_misses
-from webapp.runtime import ServeSettings
-
 VIEWER_CLIENTS = 4
 PACED_RPS = 1000.0
 """The issue's load figure: misses are also measured with the requests paced at this rate."""
@@ -182,6 +179,8 @@ def _floor_fraction(
     events: list[tuple[int, int]], window: tuple[int, int], rate_hz: float
 ) -> float:
     """Miss fraction of the bare ticking process over a phase's (start, end) [ns]."""
+    from webapp.bench_loop import floor_misses
+
     ticks = (window[1] - window[0]) * 1e-9 * rate_hz
     return floor_misses(events, *window) / ticks if ticks > 0 else 0.0
 
@@ -189,6 +188,10 @@ def _floor_fraction(
 async def _phases(
     api_port: int, viser_port: int, seconds: float, rate_hz: float, realtime: bool
 ) -> dict[str, Any]:
+    # Imported here: the load generator's spawned child imports this module and must start
+    # light (pinocchio and viser would cost it seconds of CPU inside the measured window).
+    from webapp.bench_loop import FloorProcess
+
     stop = asyncio.Event()
     received: list[int] = []
     clients = [
@@ -283,6 +286,8 @@ def bench_api_state(
 
     Returns `rps` and the loop's deadline miss fraction without load, at full load and paced,
     and the rises in percentage points (`miss_rise_pp`, `miss_rise_paced_pp`)."""
+    from webapp.runtime import ServeSettings
+
     loop_hz = rate_hz if rate_hz is not None else ServeSettings.rate_hz  # serve's default
     with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port):
         result = asyncio.run(_phases(api_port, viser_port, seconds, loop_hz, realtime))
