@@ -31,7 +31,7 @@ from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
 from webapp.bench_zenoh import _free_port
-from webapp.control_loop import ControlLoop
+from webapp.control_loop import ControlLoop, LoopStats, next_tick_after
 from webapp.lockstep import frame_bodies
 from webapp.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
 
@@ -81,30 +81,24 @@ def bare_ticks(
     clock = time.monotonic_ns
     next_tick = clock() + period
     end_ns = next_tick + round(seconds * 1e9)
-    steps = misses = 0
+    stats = LoopStats()
     worst_ns = 0
-    miss_events: list[tuple[int, int]] = []
     while next_tick < end_ns:
         remaining = next_tick - clock()
         if remaining > 0:
             time.sleep(remaining * 1e-9)
         woke = clock()
         worst_ns = max(worst_ns, woke - next_tick)
-        steps += 1
-        next_tick += period
-        if woke > next_tick:
-            skipped = (woke - next_tick) // period
-            misses += 1 + skipped
-            miss_events.append((woke, 1 + skipped))
-            steps += skipped
-            next_tick += skipped * period
+        next_tick, missed = next_tick_after(next_tick, woke, period)  # the loop's own rule
+        stats.count(woke, missed)
+    steps, misses = stats.steps, stats.misses
     return {
         "scheduling": scheduling,
         "steps": steps,
         "misses": misses,
         "deadline_miss_fraction": misses / steps if steps else 0.0,
         "worst_lateness_us": worst_ns / 1e3,
-        "miss_events": miss_events,
+        "miss_events": list(stats.miss_events),
     }
 
 

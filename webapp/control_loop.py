@@ -56,6 +56,17 @@ LATCHED_SUFFIX = "vented, latched until POST /api/reset"
 _DIGITS = re.compile(r"\d+")
 
 
+def next_tick_after(tick_ns: int, end_ns: int, period_ns: int) -> tuple[int, int]:
+    """The next tick to run after the step due at `tick_ns` ended at `end_ns`, and the ticks
+    missed: 0 in time; else 1 for the late step plus every tick it ran over (those are
+    skipped, not run late to catch up). The loop and the bench's bare ticker both count so."""
+    tick_ns += period_ns
+    if end_ns <= tick_ns:
+        return tick_ns, 0
+    skipped = (end_ns - tick_ns) // period_ns
+    return tick_ns + skipped * period_ns, 1 + skipped
+
+
 @dataclass
 class LoopStats:
     """Step timing kept for the API and `sopra bench` (last `window` steps + counters)."""
@@ -78,6 +89,23 @@ class LoopStats:
         self.misses = 0
         self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
         """(clock_ns at the late step's end, ticks missed there) of recent misses."""
+
+    def count(self, end_ns: int, missed: int) -> None:
+        """One step that ended at `end_ns` with `missed` ticks (`next_tick_after`): skipped
+        ticks count as steps and as misses."""
+        self.steps += max(1, missed)
+        if missed:
+            self.misses += missed
+            self.miss_events.append((end_ns, missed))
+
+    def copy(self) -> LoopStats:
+        """A detached copy (the windows copied), to summarize off the loop's thread."""
+        out = LoopStats(self.window)
+        out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
+        out.steps, out.misses = self.steps, self.misses
+        for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
+            getattr(out, name).extend(getattr(self, name))
+        return out
 
     def summary(self) -> dict[str, Any]:
         def pct(values: deque[float]) -> dict[str, float | None]:
@@ -243,14 +271,8 @@ class ControlLoop:
                 self.step(start)
             end = self.clock_ns()
             self.stats.compute_us.append((end - start) / 1e3)
-            self.stats.steps += 1
-            next_tick += period
-            if end > next_tick:  # ended after the next tick was due: a miss (plus skips)
-                skipped = (end - next_tick) // period
-                self.stats.misses += 1 + skipped
-                self.stats.miss_events.append((end, 1 + skipped))
-                self.stats.steps += skipped
-                next_tick += skipped * period
+            next_tick, missed = next_tick_after(next_tick, end, period)
+            self.stats.count(end, missed)
             await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick
 
     def _take_frame(self, now_ns: int) -> bool:

@@ -38,7 +38,7 @@ from hw.session import ZenohSettings, open_session
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
-from webapp.control_loop import ControlLoop
+from webapp.control_loop import ControlLoop, LoopStats, next_tick_after
 from webapp.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
@@ -555,3 +555,24 @@ def test_mocap_to_command_latency_counts_each_fresh_frame_once(stepper: Stepper)
     stepper.loop.step(stepper.now_ns)
     assert len(latency) == n + 1
     assert latency[-1] == pytest.approx(1200.0)
+
+
+def test_next_tick_after_counts_the_late_step_and_each_tick_it_ran_over() -> None:
+    period = 2_000_000
+    assert next_tick_after(0, 1_999_999, period) == (2_000_000, 0)
+    assert next_tick_after(0, 2_000_000, period) == (2_000_000, 0)  # ends as the tick is due
+    assert next_tick_after(0, 2_000_001, period) == (2_000_000, 1)
+    assert next_tick_after(0, 6_500_000, period) == (6_000_000, 3)  # ran over ticks 2 and 4 ms
+
+
+def test_loop_stats_count_and_copy() -> None:
+    stats = LoopStats()
+    stats.count(10, 0)
+    stats.count(20, 3)
+    stats.compute_us.append(5.0)
+    assert (stats.steps, stats.misses, list(stats.miss_events)) == (4, 3, [(20, 3)])
+    copy = stats.copy()
+    stats.count(30, 1)
+    stats.compute_us.append(6.0)
+    assert (copy.steps, copy.misses, list(copy.compute_us)) == (4, 3, [5.0])
+    assert copy.summary()["deadline_miss_fraction"] == 0.75

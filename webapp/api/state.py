@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from webapp.api.deps import ControlDep, RuntimeDep
 from webapp.api.schemas import StatePublic
-from webapp.control_loop import ControlLoop, LoopStats
+from webapp.control_loop import ControlLoop
 
 router = APIRouter(tags=["state"])
 LOOP_SUMMARY_TTL_S = 0.5
@@ -22,8 +22,8 @@ class LoopSummaryCache:
     """`LoopStats.summary()` off the loop thread, reused for `LOOP_SUMMARY_TTL_S`.
 
     On full windows (20 000 steps) the percentiles take ~6 ms: on the loop that would be more
-    than a control period per request. Here the loop thread only copies the windows (~0.5 ms)
-    and a worker thread computes.
+    than a control period per request. Here the API's thread only copies the windows
+    (`LoopStats.copy`, ~0.5 ms) and a worker thread computes.
     """
 
     def __init__(self) -> None:
@@ -35,18 +35,8 @@ class LoopSummaryCache:
         if self._value is not None and time.monotonic() - self._at < LOOP_SUMMARY_TTL_S:
             return self._value
         if self._pending is None:
-            stats = control.stats
-            copy = (
-                stats.window,
-                stats.scheduling,
-                stats.link_scheduling,
-                stats.steps,
-                stats.misses,
-                list(stats.compute_us),
-                list(stats.lateness_us),
-                list(stats.latency_us),
-            )
-            self._pending = asyncio.ensure_future(asyncio.to_thread(_summary, *copy))
+            copy = control.stats.copy()  # ~0.5 ms for full windows; the percentiles elsewhere
+            self._pending = asyncio.ensure_future(asyncio.to_thread(copy.summary))
         pending = self._pending
         try:
             value = await asyncio.shield(pending)
@@ -55,25 +45,6 @@ class LoopSummaryCache:
                 self._pending = None
         self._value, self._at = value, time.monotonic()
         return value
-
-
-def _summary(
-    window: int,
-    scheduling: str,
-    link_scheduling: str,
-    steps: int,
-    misses: int,
-    compute_us: list[float],
-    lateness_us: list[float],
-    latency_us: list[float],
-) -> dict[str, Any]:
-    stats = LoopStats(window)
-    stats.scheduling, stats.link_scheduling = scheduling, link_scheduling
-    stats.steps, stats.misses = steps, misses
-    stats.compute_us.extend(compute_us)
-    stats.lateness_us.extend(lateness_us)
-    stats.latency_us.extend(latency_us)
-    return stats.summary()
 
 
 async def get_loop_summary(request: Request) -> LoopSummaryCache:

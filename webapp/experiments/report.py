@@ -245,6 +245,8 @@ def _section_tasks(r: dict[str, Any]) -> list[str]:
 
 
 def _section_lateral(r: dict[str, Any]) -> list[str]:
+    from webapp.experiments.lateral import CASES
+
     lines = [f"## Lateral stiffness ({r.get('mode', '')})", ""]
     if "error" in r:
         return [*lines, f"Failed: {r['error']}", ""]
@@ -253,7 +255,7 @@ def _section_lateral(r: dict[str, Any]) -> list[str]:
         "max / rms | base push · tip reference (cos) | tip error mean / max |",
         "|---|---|---|---|---|---|",
     ]
-    for case in ("contracted", "extended"):
+    for case in CASES:
         c = r[case]
         d, f, m = (
             c["stage_lateral_displacement_mm"],
