@@ -5,6 +5,19 @@ tests/sopra_test_support.py, shared with other tests."""
 
 from __future__ import annotations
 
+import httpx
 from sopra_test_support import LiveServer, free_port, wait_for
 
-__all__ = ["LiveServer", "free_port", "wait_for"]
+__all__ = ["LiveServer", "free_port", "near_tip", "tip", "wait_for"]
+
+
+def tip(http: httpx.Client) -> list[float]:
+    """The measured tip position (m) from `GET /api/state`."""
+    return http.get("/api/state").json()["tip_position_m"]
+
+
+def near_tip(http: httpx.Client, dz_m: float = 0.005) -> list[float]:
+    """A target `dz_m` straight above the tip. Up, because the idle arm hangs at the bottom
+    of its workspace: a sideways step from there can leave the sampled set (a CI flake)."""
+    p = tip(http)
+    return [p[0], p[1], p[2] + dz_m]

@@ -13,7 +13,7 @@ from typing import Any
 
 import httpx
 import pytest
-from sopra_api_harness import LiveServer, wait_for
+from sopra_api_harness import LiveServer, near_tip, wait_for
 
 import webapp.serve
 from control.description import load_description
@@ -82,11 +82,6 @@ def rearm(http: httpx.Client, headers: dict[str, str]) -> httpx.Response:
 
 def as_client(name: str) -> dict[str, str]:
     return {**OK, "X-Sopra-Client": name}
-
-
-def near_tip(http: httpx.Client) -> list[float]:
-    tip = http.get("/api/state").json()["tip_position_m"]
-    return [tip[0] + 0.005, tip[1], tip[2]]
 
 
 # --- the token ------------------------------------------------------------------------------

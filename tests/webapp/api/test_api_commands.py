@@ -8,20 +8,11 @@ import dataclasses
 import httpx
 import numpy as np
 import pytest
-from sopra_api_harness import LiveServer, wait_for
+from sopra_api_harness import LiveServer, near_tip, tip, wait_for
 
 JSON = {"content-type": "application/json"}
 UNREACHABLE = [0.5, 0.0, -0.3]
 """28 cm beside the arm's reach."""
-
-
-def tip(http: httpx.Client) -> list[float]:
-    return http.get("/api/state").json()["tip_position_m"]
-
-
-def near_tip(http: httpx.Client, dz: float = 0.005) -> list[float]:
-    p = tip(http)
-    return [p[0], p[1], p[2] + dz]
 
 
 def test_put_target_moves_the_tip(arm: httpx.Client) -> None:
