@@ -97,7 +97,7 @@ def test_kill9_loses_at_most_a_second_and_restart_interrupts(tmp_path: Path) -> 
     try:
         first.wait_live()
         tip = np.array(first.client.get("/api/state").json()["tip_position_m"])
-        target = (tip + np.array([0.005, 0.0, 0.0])).tolist()
+        target = (tip + np.array([0.0, 0.0, 0.005])).tolist()  # up: the idle arm hangs low
         r = first.client.put(
             "/api/target", json={"position_m": target}, headers={"X-Client-Seq": "1"}
         )
