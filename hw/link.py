@@ -36,6 +36,15 @@ from hw.messages import (
 from hw.session import ZenohSettings, open_session
 
 _log = logging.getLogger(__name__)
+
+
+def age_s(now_ns: int, arrival_ns: int) -> float:
+    """Age at `now_ns` of a message that arrived at `arrival_ns` [s], never negative: a
+    message stamped on a Zenoh thread after the reader took `now_ns` is fresh (age 0), not
+    from the future (which the telemetry's validation would refuse)."""
+    return max(0, now_ns - arrival_ns) * 1e-9
+
+
 T = TypeVar("T")
 Arrival = Callable[[T, int], None]
 """Callback of a message and its arrival time [ns] (clock_ns at the Zenoh callback)."""
@@ -293,7 +302,7 @@ class Link(_Endpoint):
         if self._latest_mocap is None:
             return None
         now_ns = self._clock_ns() if now_ns is None else now_ns
-        return (now_ns - self._latest_mocap[1]) * 1e-9
+        return age_s(now_ns, self._latest_mocap[1])
 
     @property
     def valves_alive(self) -> bool:

@@ -24,6 +24,7 @@ Fault transitions are kept in `fault_log` and passed to `on_fault`.
 from __future__ import annotations
 
 import asyncio
+import logging
 import re
 import statistics
 import threading
@@ -39,7 +40,7 @@ from numpy.typing import NDArray
 from control.controller import Controller, ControlOutput, Reference
 from control.estimator import Estimator
 from control.trajectories import Trajectory
-from hw.link import Link
+from hw.link import Link, age_s
 from hw.messages import TelemetryState, ValveCommand, as_floats
 from webapp.lockstep import frame_bodies
 from webapp.scheduling import NOT_ASKED, raise_thread_priority
@@ -53,6 +54,10 @@ FRAME_PERIOD_WINDOW = 64
 """Recent frame intervals the period estimate takes the median of."""
 MIN_INTERVALS = 8
 LATCHED_SUFFIX = "vented, latched until POST /api/reset"
+STEP_FAILED = f"internal error in the control step (see the server log): {LATCHED_SUFFIX}"
+STEP_ERROR_LOG_S = 5.0
+"""A step error is logged with its traceback at most this often [s]."""
+_log = logging.getLogger(__name__)
 _DIGITS = re.compile(r"\d+")
 
 
@@ -87,6 +92,8 @@ class LoopStats:
         self.latency_us: deque[float] = deque(maxlen=self.window)
         self.steps = 0
         self.misses = 0
+        self.step_errors = 0
+        """Steps that raised (`ControlLoop.guarded_step`): each one vented and latched."""
         self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
         """(clock_ns at the late step's end, ticks missed there) of recent misses."""
 
@@ -102,7 +109,7 @@ class LoopStats:
         """A detached copy (the windows copied), to summarize off the loop's thread."""
         out = LoopStats(self.window)
         out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
-        out.steps, out.misses = self.steps, self.misses
+        out.steps, out.misses, out.step_errors = self.steps, self.misses, self.step_errors
         for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
             getattr(out, name).extend(getattr(self, name))
         return out
@@ -123,6 +130,7 @@ class LoopStats:
             "link_scheduling": self.link_scheduling,
             "steps": self.steps,
             "misses": self.misses,
+            "step_errors": self.step_errors,
             "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
             "compute_us": pct(self.compute_us),
             "lateness_us": pct(self.lateness_us),
@@ -183,6 +191,7 @@ class ControlLoop:
         """Called on the loop thread with (fault, raised) at each fault transition."""
         self._fault_keys: dict[str, str] = {}
         self._fault_texts: list[str] = []
+        self._step_error_logged_ns = -(2**62)
         """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
         self._stop = asyncio.Event()
         self._run_loop: asyncio.AbstractEventLoop | None = None
@@ -268,7 +277,7 @@ class ControlLoop:
             start = self.clock_ns()
             self.stats.lateness_us.append((start - next_tick) / 1e3)
             with self.lock:
-                self.step(start)
+                self.guarded_step(start)
             end = self.clock_ns()
             self.stats.compute_us.append((end - start) / 1e3)
             next_tick, missed = next_tick_after(next_tick, end, period)
@@ -317,7 +326,7 @@ class ControlLoop:
         """Time since the newest fresh frame arrived [s], None before the first."""
         if not self._frame_arrival_ns:
             return None
-        return (now_ns - self._frame_arrival_ns) * 1e-9
+        return age_s(now_ns, self._frame_arrival_ns)
 
     def latch(self, fault: str) -> None:
         """Keep the safe state with `fault` until `clear_latched()` (any thread)."""
@@ -414,7 +423,43 @@ class ControlLoop:
     def publish_now(self) -> None:
         """Run a step at once (e.g. to send the safe state right after an e-stop)."""
         with self.lock:
-            self.step(self.clock_ns())
+            self.guarded_step(self.clock_ns())
+
+    def guarded_step(self, now_ns: int) -> None:
+        """`step`, where an exception means the safe state instead of the end of the loop.
+
+        An error in a step is a bug (ours or a dependency's), and no step after it can be
+        trusted. So it latches `STEP_FAILED`, all channels are vented at once, and the loop
+        goes on ticking. Without this, the loop would die and the last pressures would stay
+        on until the bridge's watchdog vented them, with the server still up and unable to
+        command. Logged with its traceback, at most once every `STEP_ERROR_LOG_S`."""
+        try:
+            self.step(now_ns)
+        except Exception as exc:
+            self.stats.step_errors += 1
+            self.latch(STEP_FAILED)
+            if now_ns - self._step_error_logged_ns >= STEP_ERROR_LOG_S * 1e9:
+                self._step_error_logged_ns = now_ns
+                _log.exception("control step failed (%d so far): %s", self.stats.step_errors, exc)
+            self._vent()
+
+    def _vent(self) -> None:
+        """Publish the safe state (all channels 0 Pa, the gripper as it is) outside `step`."""
+        self.seq += 1
+        cmd = ValveCommand(
+            seq=self.seq,
+            t_ns=time.time_ns(),
+            pressure_pa=[0.0] * self.controller.robot.n_channels,
+            gripper_closed=self.gripper_closed,
+        )
+        try:
+            self.link.publish_valve_command(cmd)
+        except Exception:  # the link itself is broken: the bridge's watchdog vents
+            _log.exception("could not publish the safe state")
+            return
+        self.last_command = cmd
+        self.mode = "safe"
+        self.faults = list(self.latched)
 
     def telemetry(self, now_ns: int) -> TelemetryState:
         """The current state as the wire and the API show it."""
@@ -442,5 +487,5 @@ class ControlLoop:
             mode=self.mode,  # type: ignore[arg-type]
             faults=list(self.faults),
             mocap_age_s=age,
-            valve_state_age_s=(now_ns - measured[1]) * 1e-9 if measured else None,
+            valve_state_age_s=age_s(now_ns, measured[1]) if measured else None,
         )

@@ -32,13 +32,20 @@ from control.description import RobotDescription, load_description
 from control.estimator import Estimator
 from control.model import Robot
 from hw.keys import Keys
-from hw.link import Link
-from hw.messages import MocapBody, MocapFrame, ValveCommand, decode_valve_command
+from hw.link import Link, age_s
+from hw.messages import (
+    MocapBody,
+    MocapFrame,
+    ValveCommand,
+    ValveState,
+    decode_valve_command,
+    validate_telemetry_state,
+)
 from hw.session import ZenohSettings, open_session
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
-from webapp.control_loop import ControlLoop, LoopStats, next_tick_after
+from webapp.control_loop import STEP_FAILED, ControlLoop, LoopStats, next_tick_after
 from webapp.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
@@ -116,10 +123,12 @@ class Step:
 class RecordingLoop(ControlLoop):
     """The real loop; each step's start time, resulting mode and seq are kept for the test.
 
-    `slow_at_step`: that step (by count) sleeps 3 periods after its work, once."""
+    `slow_at_step`: that step (by count) sleeps 3 periods after its work, once.
+    `fail_at_step`: that step raises after its work, once (a bug in a step)."""
 
     steps_seen: list[Step]
     slow_at_step: int | None = None
+    fail_at_step: int | None = None
     misses_before_slow: int | None = None
 
     misses_after_slow: int | None = None
@@ -132,6 +141,9 @@ class RecordingLoop(ControlLoop):
         if self.slow_at_step is not None and self.stats.steps == self.slow_at_step:
             self.misses_before_slow = self.stats.misses
             time.sleep(3 * self.period_ns * 1e-9)
+        if self.fail_at_step is not None and self.stats.steps >= self.fail_at_step:
+            self.fail_at_step = None
+            raise RuntimeError("injected: a bug in the step")
 
 
 @dataclass
@@ -170,6 +182,7 @@ async def running_loop(
     )
     loop.steps_seen = []
     loop.slow_at_step = slow_at_step
+    loop.fail_at_step = None
     task = asyncio.create_task(loop.run())
     try:
         yield Harness(link, loop, observer)
@@ -309,6 +322,36 @@ def test_killed_bridge_makes_the_loop_safe_and_vent(
         assert all(p == 0.0 for c in vented for p in c.pressure_pa)
         assert all(p == 0.0 for p in last.pressure_pa)
         assert age is not None and age > 0.5
+
+    asyncio.run(main())
+
+
+def test_a_step_that_raises_vents_and_the_loop_ticks_on(
+    endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
+) -> None:
+    """A step that raises (a bug) does not end `run()`: the command it leaves on the wire
+    vents every channel, the fault is latched, and the loop keeps its rate until re-armed."""
+
+    async def main() -> None:
+        async with running_loop(endpoint, description) as h:
+            await start_bridge(h, spawn_bridge, endpoint)
+            h.loop.fail_at_step = h.loop.stats.steps + 20
+            await wait_until(lambda: h.loop.stats.step_errors == 1, "the failing step", 3.0)
+            failed_seq = h.loop.seq
+            steps0 = h.loop.stats.steps
+            await asyncio.sleep(0.5)
+            steps1 = h.loop.stats.steps
+            received = h.observer.snapshot()
+            faults, mode = list(h.loop.faults), h.loop.mode
+            h.loop.clear_latched()
+            await wait_until(lambda: h.loop.mode == "holding", "holding after re-arm", 3.0)
+
+        vent = next(c for c, _ in received if c.seq == failed_seq)
+        assert vent.pressure_pa == [0.0] * N
+        after = [c for c, _ in received if c.seq >= failed_seq]
+        assert len(after) > 50 and all(p == 0.0 for c in after for p in c.pressure_pa)
+        assert (steps1 - steps0) / (0.5 * RATE_HZ) > 0.8
+        assert mode == "safe" and faults == [STEP_FAILED]
 
     asyncio.run(main())
 
@@ -502,8 +545,14 @@ def test_rearm_holds_the_measured_pose_not_the_old_target(
 def test_reset_is_refused_without_fresh_mocap(
     stepper: Stepper, description: RobotDescription
 ) -> None:
-    """Re-arm needs live frames: with mocap stale (or the valve bridge gone) reset refuses,
-    says why, and leaves the latch in place."""
+    """Re-arm needs live frames: with no estimate yet, mocap stale or the valve bridge gone
+    reset refuses, says why, and leaves the latch in place."""
+    fresh = Stepper(description)  # no frame yet: no estimate
+    assert not runtime_of(fresh, description).reset()
+    assert runtime_of(fresh, description).rearm_blocker() == (
+        "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge running? see "
+        "GET /api/health)"
+    )
     runtime = runtime_of(stepper, description)
     stepper.tick(frame=False, n=110)
     assert not runtime.reset()
@@ -576,3 +625,49 @@ def test_loop_stats_count_and_copy() -> None:
     stats.compute_us.append(6.0)
     assert (copy.steps, copy.misses, list(copy.compute_us)) == (4, 3, [5.0])
     assert copy.summary()["deadline_miss_fraction"] == 0.75
+
+
+def test_messages_stamped_after_the_step_began_are_age_zero(stepper: Stepper) -> None:
+    """A frame or valve state stamped on a Zenoh thread after the step took its time (a race
+    that made the telemetry's validation raise in `POST /api/estop`) is fresh: age 0, and
+    the telemetry state passes the wire's validation."""
+    now = stepper.now_ns
+    stepper.frame()
+    stepper.link.latest_mocap = (stepper.link.latest_mocap[0], now + 200_000)
+    stepper.link.latest_valve_state = (
+        ValveState(seq=1, t_ns=0, pressure_pa=[0.0] * N),
+        now + 300_000,
+    )
+    stepper.loop.step(now)
+    state = stepper.loop.telemetry(now)
+    assert state.mocap_age_s == 0.0 and state.valve_state_age_s == 0.0
+    validate_telemetry_state(state, N)
+    assert age_s(now, now + 1) == 0.0 and age_s(now + 2_000_000, now) == pytest.approx(2e-3)
+
+
+def test_guarded_step_turns_an_error_into_the_latched_safe_state(stepper: Stepper) -> None:
+    """An exception in a step: counted, `STEP_FAILED` latched, a vented command published
+    (the gripper left as it was), and steps after it stay safe until the latch is cleared."""
+    stepper.loop.gripper_closed = True
+    step = stepper.loop.controller.step
+
+    def broken(*args: object, **kw: object) -> object:
+        raise FloatingPointError("injected")
+
+    stepper.loop.controller.step = broken  # type: ignore[method-assign]
+    stepper.now_ns += 5_000_000
+    stepper.frame()
+    stepper.loop.guarded_step(stepper.now_ns)
+    assert stepper.loop.stats.step_errors == 1
+    assert stepper.loop.stats.summary()["step_errors"] == 1
+    assert stepper.loop.latched == [STEP_FAILED] and stepper.loop.mode == "safe"
+    last = stepper.link.commands[-1]
+    assert last.pressure_pa == [0.0] * N and last.gripper_closed
+    assert last.seq == stepper.loop.seq
+    stepper.loop.controller.step = step  # type: ignore[method-assign]
+    stepper.tick(n=3)
+    assert stepper.loop.mode == "safe" and stepper.loop.faults == [STEP_FAILED]
+    assert stepper.pressures == [0.0] * N
+    stepper.loop.clear_latched()
+    stepper.tick()
+    assert stepper.loop.mode == "holding" and any(p > 0 for p in stepper.pressures)

@@ -6,6 +6,7 @@ import time
 
 from fastapi import APIRouter
 
+from hw.link import age_s
 from webapp.api.deps import ControlDep, RuntimeDep
 from webapp.api.schemas import HealthPublic
 
@@ -25,7 +26,7 @@ async def health(runtime: RuntimeDep, control: ControlDep) -> HealthPublic:
         valves_alive=bool(link and link.valves_alive),
         mocap_alive=bool(link and link.mocap_alive),
         mocap_age_s=age,
-        valve_state_age_s=(now - measured[1]) * 1e-9 if measured else None,
+        valve_state_age_s=age_s(now, measured[1]) if measured else None,
         mode=control.mode,
         faults=list(control.faults),
         robot=runtime.settings.robot,
