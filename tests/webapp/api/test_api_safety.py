@@ -37,15 +37,22 @@ def test_estop_vents_everything_and_reset_rearms(arm: httpx.Client) -> None:
     assert state["tip_error_m"] < 0.02
 
 
-def test_reset_without_estimate_is_409(live: LiveServer, arm: httpx.Client) -> None:
-    """Without a mocap estimate there is no pose to re-arm from: 409 saying what to check."""
+def test_reset_refused_for_a_passing_reason_is_still_409(
+    live: LiveServer, arm: httpx.Client
+) -> None:
+    """Reset refused, but the blocker gone when the answer is written (frames came back in
+    between): still 409, with the first thing to check. (The blockers' own texts are tested
+    on the loop in tests/webapp/test_control_loop.py; here the live mocap would make them
+    depend on the machine's load.)"""
     runtime = live.runtime
     assert runtime is not None
     live.call(lambda: setattr(runtime, "reset", lambda: False))
+    live.call(lambda: setattr(runtime, "rearm_blocker", lambda: None))
     try:
         r = arm.post("/api/reset")
     finally:
         live.call(lambda: delattr(runtime, "reset"))
+        live.call(lambda: delattr(runtime, "rearm_blocker"))
     assert r.status_code == 409
     assert r.json() == {
         "detail": "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
