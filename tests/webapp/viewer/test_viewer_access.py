@@ -38,8 +38,8 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveSystem]:
 
 @pytest.fixture(scope="module")
 def home(system: LiveSystem) -> np.ndarray:
-    """The target the arm held at start-up: well inside the workspace."""
-    return target(system)
+    """The target the system starts from: 2 cm above the hanging arm."""
+    return system.home
 
 
 @pytest.fixture
@@ -95,7 +95,7 @@ def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveS
                 name = await a.node_name("TransformControlsMessage")
                 goal = target(live) + np.array([0.0, 0.01, 0.0])
                 await a.drag(name, [tuple(goal)])  # type: ignore[list-item]
-                live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "A's target", 3.0)
+                live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "A's target", 10.0)
                 held = live.runtime.lease.holder()
                 assert held is not None and held.client == a_id and not held.implicit
                 t_b = time.monotonic()

@@ -52,7 +52,7 @@ def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveS
             path = [tuple(start + (goal - start) * s) for s in np.linspace(0.2, 1.0, 6)]
             t_drag = time.monotonic()
             await a.drag(name, path)  # type: ignore[arg-type]
-            await b.wait_for(is_position(name, goal), timeout_s=3.0, after_s=t_drag)
+            await b.wait_for(is_position(name, goal), timeout_s=10.0, after_s=t_drag)
             live.wait(
                 lambda: (
                     live.runtime.control is not None
@@ -60,7 +60,7 @@ def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveS
                     and np.allclose(live.runtime.control.target_m, goal, atol=1e-9)
                 ),
                 "the runtime's target to be the dragged position",
-                3.0,
+                10.0,
             )
             live.wait(
                 lambda: np.linalg.norm(tip(live) - goal) < 0.005,

@@ -26,6 +26,8 @@ from webapp.tasks import TaskRunner
 from webapp.viewer.viewer import Viewer
 
 REPO = Path(__file__).resolve().parents[3]
+HOME_LIFT_M = 0.02
+"""`LiveSystem.home` is this far above the tip the arm hung at on start-up [m]."""
 
 
 def free_port() -> int:
@@ -64,6 +66,8 @@ class LiveSystem:
         self.bridge: subprocess.Popen[bytes] | None = None
         self.bridge_log = tmp / "bridge.log"
         self.viewer: Viewer | None = None
+        self.home = np.zeros(3)
+        """The target every test starts from (set by `start`) [m]."""
 
     def run(self, coro: Coroutine[Any, Any, Any], timeout_s: float = 10.0) -> Any:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
@@ -105,6 +109,26 @@ class LiveSystem:
         self.wait(lambda: self.mode() in ("holding", "running"), "the arm to be live", 15.0)
         self.viewer = Viewer(self.runtime, host="127.0.0.1", port=self.settings.viser_port)
         self.on_loop(self.viewer.start)  # as `sopra serve` does: from the loop thread
+        # The workspace thread competes for the CPU and the GIL while it samples: tests
+        # start after it, not beside it (their first drags timed out on a loaded machine).
+        workspace = self.viewer.workspace
+        self.wait(
+            lambda: workspace.ready.is_set() or workspace.note.startswith("workspace surfaces"),
+            "the workspace surfaces",
+            60.0,
+        )
+        # The idle arm hangs at the bottom of its workspace, where a sideways drag can leave
+        # it: every test starts from a target 2 cm above that.
+        snap = self.runtime.snapshot
+        assert snap is not None
+        self.home = np.array(snap.state.tip_position_m) + np.array([0.0, 0.0, HOME_LIFT_M])
+        self.run(self.runtime.set_target(self.home))
+        self.wait(lambda: self.tip_error_m() < 0.005, "the arm at the home target", 10.0)
+
+    def tip_error_m(self) -> float:
+        """Distance of the tip from the target [m], from the newest snapshot."""
+        snap = self.runtime.snapshot
+        return float("inf") if snap is None else snap.state.tip_error_m
 
     def mode(self) -> str | None:
         snap = self.runtime.snapshot
