@@ -2,8 +2,10 @@
 `GET /api/telemetry/events`: the newest mode changes, faults and task transitions.
 
 Each stream has its own bounded queue (`Runtime.subscribe`); a slow client loses its oldest
-states, never slows the control loop. A comment line is sent when no state came for
-`HEARTBEAT_S`, so proxies and clients can tell a quiet stream from a dead one.
+states, never slows the control loop. States go out in time order: the first is taken fresh
+when the stream starts, and states queued before it are dropped. A comment line is sent when
+no state came for `HEARTBEAT_S`, so proxies and clients can tell a quiet stream from a dead
+one.
 """
 
 from __future__ import annotations
@@ -56,14 +58,20 @@ async def stream(
     closing: asyncio.Event = request.app.state.streams_closing
     try:
         yield ServerSentEvent(comment="sopra telemetry", retry=RETRY_MS)
+        sent_ns = 0
         if runtime.control is not None:
-            yield _event(runtime.state())
+            first = runtime.state()
+            sent_ns = first.t_ns
+            yield _event(first)
         while not closing.is_set():
             try:
                 state = await asyncio.wait_for(queue.get(), HEARTBEAT_S)
             except TimeoutError:
                 yield ServerSentEvent(comment="heartbeat")
                 continue
+            if state.t_ns <= sent_ns:
+                continue  # queued before the fresh first state was taken: older than it
+            sent_ns = state.t_ns
             yield _event(state)
     finally:
         runtime.unsubscribe(queue)

@@ -52,6 +52,32 @@ def test_stream_yields_states(live: LiveServer, http: httpx.Client) -> None:
     wait_for(lambda: live.call(lambda: len(runtime._streams)) == baseline, 3.0, "the unsubscribe")
 
 
+def test_states_queued_before_the_first_are_not_sent_after_it(
+    live: LiveServer, http: httpx.Client
+) -> None:
+    """A state fanned into the stream's queue before its fresh first state was taken (the
+    control thread publishes every 20 ms) is older than that one: it is dropped, so the
+    stream never goes back in time."""
+    runtime = live.runtime
+    assert runtime is not None
+    old = live.call(runtime.state)
+    subscribe = runtime.subscribe
+
+    def subscribe_with_an_old_state_queued() -> object:
+        queue = subscribe()
+        queue.put_nowait(old)
+        return queue
+
+    live.call(lambda: setattr(runtime, "subscribe", subscribe_with_an_old_state_queued))
+    try:
+        states, _, _ = read_stream(http, 0.5)
+    finally:
+        live.call(lambda: delattr(runtime, "subscribe"))
+    assert len(states) >= 3
+    assert old.t_ns not in [s["t_ns"] for s in states]
+    assert [s["t_ns"] for s in states] == sorted(s["t_ns"] for s in states)
+
+
 def test_quiet_stream_sends_heartbeats(live: LiveServer, http: httpx.Client) -> None:
     """With no telemetry coming, the stream sends comment lines instead of going silent."""
     control = live.runtime.control if live.runtime else None
