@@ -374,7 +374,8 @@ class Runtime:
                     "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
                     "running? see GET /api/health)"
                 )
-            if age > control.hold_after_s():
+            # + one period: a frame that arrived since the last tick is not taken yet.
+            if age > control.hold_after_s() + control.period_ns * 1e-9:
                 return (
                     f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
                     "ago); re-arming needs live frames (see GET /api/health)"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import math
 import os
 import signal
 import socket
@@ -132,6 +133,8 @@ class RecordingLoop(ControlLoop):
     misses_before_slow: int | None = None
 
     misses_after_slow: int | None = None
+    slow_s = 0.0
+    """How long the slow step's sleep took [s]."""
 
     def step(self, now_ns: int) -> None:
         if self.misses_before_slow is not None and self.misses_after_slow is None:
@@ -140,7 +143,9 @@ class RecordingLoop(ControlLoop):
         self.steps_seen.append(Step(now_ns, self.mode, self.seq, list(self.faults)))
         if self.slow_at_step is not None and self.stats.steps == self.slow_at_step:
             self.misses_before_slow = self.stats.misses
+            t0 = time.monotonic()
             time.sleep(3 * self.period_ns * 1e-9)
+            self.slow_s = time.monotonic() - t0
         if self.fail_at_step is not None and self.stats.steps >= self.fail_at_step:
             self.fail_at_step = None
             raise RuntimeError("injected: a bug in the step")
@@ -263,14 +268,16 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
 
 def test_a_slow_step_is_counted_in_misses(endpoint: str, description: RobotDescription) -> None:
     """A step that overruns by 3 periods adds 3 misses (itself and the 2 ticks it skipped;
-    up to 5 if the sleep overshoots on a loaded machine); skipped ticks count as steps, so
-    steps stay ≈ rate × time while the loop does not run them late to catch up."""
+    up to 2 more for a late start and its own work, and one per period the sleep overshot on
+    a loaded machine); skipped ticks count as steps, so steps stay ≈ rate × time while the
+    loop does not run them late to catch up."""
 
     async def main() -> None:
         async with running_loop(endpoint, description, slow_at_step=50) as h:
             t0 = time.monotonic()
             await wait_until(lambda: h.loop.stats.steps >= 200, "200 steps", 5.0)
             misses_after = h.loop.misses_after_slow
+            slow_s = h.loop.slow_s
             elapsed = time.monotonic() - t0
             stats = h.loop.stats
             executed = len(h.loop.steps_seen)
@@ -281,7 +288,8 @@ def test_a_slow_step_is_counted_in_misses(endpoint: str, description: RobotDescr
             f"\nslow step: misses {before} → {misses_after}; total {stats.misses} in "
             f"{stats.steps} steps ({executed} executed) over {elapsed:.2f} s"
         )
-        assert 3 <= misses_after - before <= 5
+        overshoot = max(0, math.ceil(slow_s / PERIOD_S) - 3)
+        assert 3 <= misses_after - before <= 5 + overshoot
         assert stats.summary()["deadline_miss_fraction"] > 0
         assert abs(stats.steps / (elapsed * RATE_HZ) - 1.0) <= 0.10
         assert executed <= stats.steps - 2
@@ -567,6 +575,13 @@ def test_reset_is_refused_without_fresh_mocap(
         "cannot re-arm: the valve bridge is not connected (see GET /api/health)"
     )
     stepper.link.valves_alive = True
+    # Fresh means taken within the hold time plus one period (a frame that arrived since the
+    # last tick is not taken yet).
+    limit_ns = round(stepper.loop.hold_after_s() * 1e9) + stepper.loop.period_ns
+    stepper.now_ns += limit_ns + 1_000_000
+    assert (runtime.rearm_blocker() or "").startswith("cannot re-arm: mocap is stale")
+    stepper.now_ns -= 2_000_000
+    assert runtime.rearm_blocker() is None
     assert runtime.reset()
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import httpx
 import pytest
-from sopra_api_harness import LiveServer, near_tip, wait_for
+from sopra_api_harness import LiveServer, near_tip, rearm, wait_for
 
 import webapp.serve
 from control.description import load_description
@@ -65,19 +65,6 @@ def g(guarded: LiveServer) -> Iterator[httpx.Client]:
         if client.get("/api/state").json()["mode"] == "estop":
             assert rearm(client, OK).status_code == 200
             guarded.free_lease()
-
-
-def rearm(http: httpx.Client, headers: dict[str, str]) -> httpx.Response:
-    """`POST /api/reset`, retried while the watchdog refuses it for a moment (stale mocap on
-    a loaded machine)."""
-    deadline = time.monotonic() + 3.0
-    while True:
-        r = http.post("/api/reset", headers=headers)
-        if r.status_code != 409 or not r.json()["detail"].startswith("cannot re-arm"):
-            return r
-        if time.monotonic() > deadline:
-            return r
-        time.sleep(0.05)
 
 
 def as_client(name: str) -> dict[str, str]:

@@ -8,7 +8,7 @@ import dataclasses
 import httpx
 import numpy as np
 import pytest
-from sopra_api_harness import LiveServer, near_tip, tip, wait_for
+from sopra_api_harness import LiveServer, near_tip, rearm, tip, wait_for
 
 JSON = {"content-type": "application/json"}
 UNREACHABLE = [0.5, 0.0, -0.3]
@@ -212,6 +212,6 @@ def test_operator_token(live: LiveServer, arm: httpx.Client) -> None:
         assert arm.get("/api/state").status_code == 200
         assert arm.post("/api/estop").status_code == 200
         assert arm.post("/api/reset").status_code == 401
-        assert arm.post("/api/reset", headers=ok).status_code == 200
+        assert rearm(arm, ok).status_code == 200
     finally:
         live.call(lambda: setattr(runtime, "settings", original))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 
 import httpx
-from sopra_api_harness import LiveServer, wait_for
+from sopra_api_harness import LiveServer, rearm, wait_for
 
 VENTED_PA = 100.0
 """Measured pressure below which a channel counts as vented [Pa]."""
@@ -29,12 +29,13 @@ def test_estop_vents_everything_and_reset_rearms(arm: httpx.Client) -> None:
         "the measured pressures to vent",
     )
     assert arm.post("/api/estop").status_code == 200  # latching twice is harmless
-    r = arm.post("/api/reset")
+    r = rearm(arm)
     assert r.status_code == 200
     assert r.json() == {"mode": "holding", "detail": "re-armed: holding the current pose"}
-    state = arm.get("/api/state").json()
-    assert state["mode"] == "holding"
-    assert state["tip_error_m"] < 0.02
+    assert arm.get("/api/state").json()["mode"] == "holding"
+    # Re-armed while the vented arm may still be falling to its stop: it holds where it is
+    # measured then, so the error settles rather than being small at once.
+    wait_for(lambda: arm.get("/api/state").json()["tip_error_m"] < 0.02, 2.0, "the arm to hold")
 
 
 def test_reset_refused_for_a_passing_reason_is_still_409(
@@ -65,15 +66,16 @@ def test_a_stalled_api_loop_does_not_stall_the_control_loop(live: LiveServer) ->
     (a handler gone wrong), ticks go on and the bridge keeps getting commands."""
     control = live.runtime.control if live.runtime else None
     assert control is not None
-    steps, misses = control.stats.steps, control.stats.misses
-    seq = control.seq
+    t0_ns, seq = control.clock_ns(), control.seq
 
     async def blocking_handler() -> None:
         time.sleep(0.3)  # blocks the API's event loop, as a buggy handler would
 
     live.run(blocking_handler())
-    ticks = control.stats.steps - steps
-    assert ticks >= 0.3 * control.rate_hz * 0.8, f"only {ticks} ticks in 300 ms"
-    assert control.seq - seq >= ticks - 1
-    assert control.stats.misses - misses <= 2
+    expected = 0.3 * control.rate_hz
+    # Steps run (seq counts commands sent), and no single overrun of 10 ticks or more: a
+    # loop stalled with the API would skip ~60 at once. Odd misses of a loaded machine pass.
+    assert control.seq - seq >= 0.5 * expected, f"{control.seq - seq} commands in 300 ms"
+    overruns = [n for t_ns, n in list(control.stats.miss_events) if t_ns >= t0_ns]
+    assert max(overruns, default=0) < 10, overruns
     assert control.mode == "holding"

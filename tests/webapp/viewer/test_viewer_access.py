@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser._messages as vm
-from viewer_live_system import LiveSystem, port, target
+from viewer_live_system import LiveSystem, click_reset_until_rearmed, port, target
 from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
 from webapp.recording import read_recording, recording_files
@@ -143,11 +143,7 @@ def test_a_rest_holder_blocks_the_buttons_but_not_the_estop(live: LiveSystem) ->
             await a.wait_for(notification("Reset refused"), 3.0, after_s=t2)
             assert control.estop
             live.runtime.lease.release("script")
-            deadline = time.monotonic() + 5.0
-            while control.estop and time.monotonic() < deadline:
-                await a.click("Reset")  # the watchdog may refuse re-arming for a moment
-                await asyncio.sleep(0.2)
-            assert not control.estop
+            await click_reset_until_rearmed(a, live)
 
     asyncio.run(scenario())
     assert not [t for t in runner.list() if t.id not in known]  # no button queued a task
@@ -249,8 +245,7 @@ def test_a_browsers_commands_are_recorded_under_its_own_client(
                     )
                 await a.click("E-STOP")
                 live.wait(lambda: control.estop, "the e-stop to latch", 3.0)
-                await a.click("Reset")  # this browser holds the lease since its drag
-                live.wait(lambda: not control.estop, "the re-arm", 5.0)
+                await click_reset_until_rearmed(a, live)  # it holds the lease since its drag
                 return a_id
 
         a_id = asyncio.run(scenario())

@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser._messages as vm
-from viewer_live_system import LiveSystem, port, port_is_free, target
+from viewer_live_system import (
+    LiveSystem,
+    click_reset_until_rearmed,
+    port,
+    port_is_free,
+    target,
+)
 from viser_ws_client import BrowserClient, is_gui_value, is_position
 
 from webapp.tasks import FINAL
@@ -242,8 +248,7 @@ def test_estop_button_latches_and_reset_rearms(live: LiveSystem) -> None:
             live.wait(lambda: control.estop, "the e-stop to latch", 2.0)
             latency = time.monotonic() - t0
             live.wait(lambda: live.mode() == "estop", "telemetry mode estop", 2.0)
-            await a.click("Reset")
-            live.wait(lambda: not control.estop, "the reset", 2.0)
+            await click_reset_until_rearmed(a, live)
             live.wait(lambda: live.mode() == "holding", "holding again", 2.0)
             return latency
 

@@ -184,3 +184,16 @@ def target(live: LiveSystem) -> np.ndarray:
     snap = live.runtime.snapshot
     assert snap is not None
     return np.array(snap.state.target_position_m)
+
+
+async def click_reset_until_rearmed(browser: Any, live: LiveSystem, timeout_s: float = 5.0) -> None:
+    """Click Reset (on a `viser_ws_client.BrowserClient`) until the e-stop is cleared: the
+    watchdog refuses re-arming while mocap is late for a moment on a loaded machine."""
+    control = live.runtime.control
+    assert control is not None
+    deadline = time.monotonic() + timeout_s
+    while control.estop:
+        if time.monotonic() > deadline:
+            raise AssertionError(f"Reset clicked for {timeout_s} s, still e-stopped")
+        await browser.click("Reset")
+        await asyncio.sleep(0.2)
