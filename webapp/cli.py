@@ -228,7 +228,10 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
         from webapp.lifetime import end_with_parent
 
         try:
-            if not end_with_parent(args.parent_pid):
+            # SIGKILL, not SIGTERM: a Python handler runs only between bytecodes, and the
+            # main thread may be inside a blocking native call (a Zenoh open toward the dead
+            # server) for long. Orphaned, the plant has nothing to serve or vent.
+            if not end_with_parent(args.parent_pid, signal.SIGKILL):
                 _stderr(f"sopra bridge sim: parent {args.parent_pid} is gone; not starting")
                 return 1
         except OSError as exc:

@@ -3,8 +3,10 @@
 `sopra serve` starts `sopra bridge sim` as a child. If the server is killed (kill -9, OOM),
 an orphaned simulator would keep publishing mocap under the robot's keys, and a restarted
 server would start a second one beside it: two plants answering one controller. Linux's
-PR_SET_PDEATHSIG sends the child a signal when its parent dies; the child's SIGTERM handler
-then stops it cleanly (its own watchdog vents first, as with a real bridge).
+PR_SET_PDEATHSIG sends the child a signal when its parent dies. The simulator asks for
+SIGKILL: with a handler (SIGTERM) it stayed alive whenever the server died while the
+simulator's main thread was in a blocking native call, and an orphaned plant has nothing to
+serve or vent.
 """
 
 from __future__ import annotations

@@ -1,0 +1,68 @@
+"""`sopra bridge sim --parent-pid` (webapp/lifetime.py): the simulator ends with its parent
+even while its main thread is blocked in native code."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# A parent that starts the simulator toward `port`, prints its pid, and exits after `life_s`.
+PARENT = textwrap.dedent(
+    """
+    import os, subprocess, sys, time
+    port, life_s = sys.argv[1], float(sys.argv[2])
+    child = subprocess.Popen(
+        [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", "lifetime",
+         "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--parent-pid", str(os.getpid())],
+        stderr=subprocess.DEVNULL,
+    )
+    print(child.pid, flush=True)
+    time.sleep(life_s)
+    """
+)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_simulator_ends_with_its_parent_while_blocked_in_a_zenoh_open() -> None:
+    """Toward a peer that accepts TCP and never answers, the simulator's Zenoh open blocks
+    for seconds; its parent dying then still ends it at once (with a SIGTERM handler it
+    lived on for ~7 s, until the open gave up)."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        port = silent.getsockname()[1]
+        parent = subprocess.Popen(
+            [sys.executable, "-c", PARENT, str(port), "3.0"],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        try:
+            parent.wait(30)
+            t_end = time.monotonic()
+            while _running(child) and time.monotonic() - t_end < 5.0:
+                time.sleep(0.02)
+            gone_s = time.monotonic() - t_end
+            assert not _running(child), "the simulator outlived its parent by 5 s"
+            print(f"\nsimulator gone {gone_s * 1e3:.0f} ms after its parent ended")
+            assert gone_s < 1.0
+        finally:
+            if _running(child):
+                subprocess.run(["kill", "-9", str(child)], check=False)
