@@ -76,8 +76,10 @@ def run_bench(
         say("vectorized forward kinematics (5 × 100000 configurations)…")
         out["fk_batch_per_s"] = bench_fk_batch(robot)
     if "plant" in only:
-        say("simulated plant at 1 kHz (2 simulated seconds)…")
-        out["plant_realtime_factor"] = bench_plant(robot)
+        say("simulated plant at 1 kHz (10 × 0.2 simulated seconds)…")
+        plant = bench_plant(robot)
+        out["plant_realtime_factor"] = plant["median"]
+        out["plant_realtime_factor_range"] = [plant["min"], plant["max"]]
     if "zenoh" in only:
         say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
         from webapp.bench_zenoh import bench_zenoh_roundtrip
@@ -104,8 +106,10 @@ def run_bench(
     return out
 
 
-def bench_plant(robot: Robot, sim_seconds: float = 2.0) -> float:
-    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process."""
+def bench_plant(robot: Robot, sim_seconds: float = 2.0, runs: int = 10) -> dict[str, float]:
+    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process:
+    the median over `runs` stretches of `sim_seconds / runs` each (a stall of this VM spoils
+    one stretch, not the figure), with the slowest and fastest stretch beside it."""
     from hw.sim.plant import SimPlant
 
     plant = SimPlant(robot.description)
@@ -114,7 +118,14 @@ def bench_plant(robot: Robot, sim_seconds: float = 2.0) -> float:
     p[-1] = 0.8 * plant.limits_pa[-1]
     plant.command(p, False)
     plant.step(100)  # warm up
-    steps = int(sim_seconds / plant.config.dt_s)
-    t0 = time.perf_counter()
-    plant.step(steps)
-    return steps * plant.config.dt_s / (time.perf_counter() - t0)
+    steps = max(1, int(sim_seconds / runs / plant.config.dt_s))
+    factors = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        plant.step(steps)
+        factors.append(steps * plant.config.dt_s / (time.perf_counter() - t0))
+    return {
+        "median": float(np.median(factors)),
+        "min": float(min(factors)),
+        "max": float(max(factors)),
+    }

@@ -88,7 +88,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if "fk_batch_per_s" in result:
         print(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
     if "plant_realtime_factor" in result:
-        print(f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process)")
+        lo, hi = result["plant_realtime_factor_range"]
+        print(
+            f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process; "
+            f"median of 10 stretches of 0.2 s, range {lo:.1f}–{hi:.1f})"
+        )
     if "zenoh_roundtrip_us" in result:
         rt = result["zenoh_roundtrip_us"]
         print(

@@ -122,6 +122,8 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     rt = doc["zenoh_roundtrip_us"]
     assert rt["baseline_p50"] > 0 and rt["baseline_p99"] >= rt["baseline_p50"]
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
+    lo, hi = doc["plant_realtime_factor_range"]
+    assert 0 < lo <= doc["plant_realtime_factor"] <= hi
     for key, rate_hz in (("loop", 500.0), ("loop_1khz", 1000.0)):
         loop, bare = doc[key], doc[key]["bare_ticks"]
         assert loop["rate_hz"] == rate_hz and loop["scheduling"] == bare["scheduling"]
