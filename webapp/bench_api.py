@@ -153,20 +153,31 @@ def _request(port: int, path: str) -> tuple[int, bytes]:
     return int(head.split()[1]), body
 
 
-def _wait_live(proc: subprocess.Popen[bytes], api_port: int) -> None:
-    """Until the arm is held and both workspaces are computed (start-up work is over)."""
-    deadline = time.monotonic() + START_TIMEOUT_S
+def _wait_live(proc: subprocess.Popen[bytes], api_port: int, viser_port: int) -> dict[str, float]:
+    """Until the arm is held and both workspaces are computed (start-up work is over).
+
+    Returns the start-up times from the Popen [s]: `page_s`, the landing page and the 3D
+    view both answering 200 (what a new user opens first), and `arm_holding_s`."""
+    t0 = time.monotonic()
+    times: dict[str, float] = {}
+    deadline = t0 + START_TIMEOUT_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"sopra serve exited with {proc.returncode}")
         with contextlib.suppress(OSError, ValueError, KeyError, IndexError):
-            health = json.loads(_request(api_port, "/api/health")[1])
-            if health["mode"] == "holding" and all(
-                _request(api_port, f"/api/workspace?prismatic={p}")[0] == 200
-                for p in ("true", "false")
+            if "page_s" not in times and all(
+                _request(port, "/")[0] == 200 for port in (api_port, viser_port)
             ):
-                return
-        time.sleep(0.3)
+                times["page_s"] = time.monotonic() - t0
+            health = json.loads(_request(api_port, "/api/health")[1])
+            if health["mode"] == "holding":
+                times.setdefault("arm_holding_s", time.monotonic() - t0)
+                if "page_s" in times and all(
+                    _request(api_port, f"/api/workspace?prismatic={p}")[0] == 200
+                    for p in ("true", "false")
+                ):
+                    return times
+        time.sleep(0.05)
     raise RuntimeError(f"sopra serve was not ready after {START_TIMEOUT_S:.0f} s")
 
 
@@ -255,9 +266,9 @@ async def _phases(
 @contextlib.contextmanager
 def served(
     robot: str, rate_hz: float | None = None, realtime: bool = True
-) -> Iterator[tuple[int, int, int]]:
+) -> Iterator[tuple[int, int, int, dict[str, float]]]:
     """`sopra serve` (simulated plant) on free ports, ready (arm held, workspace computed):
-    yields (pid, API port, viewer port); SIGTERM afterwards."""
+    yields (pid, API port, viewer port, start-up times of `_wait_live`); SIGTERM afterwards."""
     api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
     cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", robot]
     cmd += ["--api-port", str(api_port), "--viser-port", str(viser_port)]
@@ -268,8 +279,8 @@ def served(
         cmd.append("--no-realtime")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        _wait_live(proc, api_port)
-        yield proc.pid, api_port, viser_port
+        startup = _wait_live(proc, api_port, viser_port)
+        yield proc.pid, api_port, viser_port, startup
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -289,7 +300,7 @@ def bench_api_state(
     from webapp.runtime import ServeSettings
 
     loop_hz = rate_hz if rate_hz is not None else ServeSettings.rate_hz  # serve's default
-    with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port):
+    with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port, startup):
         result = asyncio.run(_phases(api_port, viser_port, seconds, loop_hz, realtime))
         scheduling = json.loads(_request(api_port, "/api/state")[1])["loop"]["scheduling"]
     load = result["load"]
@@ -317,6 +328,8 @@ def bench_api_state(
         "steps_idle": result["idle"]["steps"],
         "steps_loaded": result["loaded"]["steps"],
         "viewer_frames_per_client_per_s": result["viewer_frames_per_client_per_s"],
+        "startup_page_s": startup["page_s"],
+        "startup_arm_holding_s": startup["arm_holding_s"],
     }
 
 

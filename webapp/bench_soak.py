@@ -190,7 +190,7 @@ def bench_soak(
 ) -> dict[str, Any]:
     """Run the soak; rows per interval and a summary of the trends."""
     say = progress or (lambda _m: None)
-    with served("benchsoak") as (pid, api_port, viser_port):
+    with served("benchsoak") as (pid, api_port, viser_port, _startup):
         say(
             f"soak: {minutes:g} min, {VIEWER_CLIENTS} viewer clients, GET /api/state at "
             f"{poll_hz:g} Hz, a new target every {move_s:g} s; a row every {interval_s:g} s"

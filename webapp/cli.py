@@ -120,6 +120,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"phases {api['floor_fraction_idle']:.2%}, {api['floor_fraction_loaded']:.2%}, "
             f"{api['floor_fraction_paced']:.2%}"
         )
+        print(
+            f"  start-up: landing page and 3D view answer {api['startup_page_s']:.2f} s after "
+            f"`sopra serve` starts, the arm is held at {api['startup_arm_holding_s']:.2f} s"
+        )
     if "loop" in result:
         for key in ("loop", "loop_1khz"):
             lp = result[key]

@@ -139,6 +139,9 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert api["loop_scheduling"] == doc["loop"]["scheduling"]
     for phase in ("idle", "loaded", "paced"):
         assert 0.0 <= api[f"floor_fraction_{phase}"] <= 1.0
+    # Start-up: both pages answer before the workspace is done; the times are the server's
+    # own (a ready server could not be measured below the interpreter's start of ~0.3 s).
+    assert 0.3 < api["startup_page_s"] < 60 and 0.3 < api["startup_arm_holding_s"] < 60
     assert "…" in result.stderr  # progress goes to stderr
 
 
