@@ -191,8 +191,9 @@ class ControlLoop:
         """Called on the loop thread with (fault, raised) at each fault transition."""
         self._fault_keys: dict[str, str] = {}
         self._fault_texts: list[str] = []
-        self._step_error_logged_ns = -(2**62)
         """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
+        self._error_logged_ns: dict[str, int] = {}
+        """When each kind of step error was last logged (`_log_error`) [ns]."""
         self._stop = asyncio.Event()
         self._run_loop: asyncio.AbstractEventLoop | None = None
         self.lock = threading.RLock()
@@ -399,26 +400,34 @@ class ControlLoop:
             mode = "running" if self._trajectory is not None else "holding"
             if out.unreachable:
                 faults.append("target unreachable: holding")
-        self.seq += 1
-        cmd = ValveCommand(
-            seq=self.seq,
-            t_ns=time.time_ns(),
-            pressure_pa=as_floats(pressure),
-            gripper_closed=self.gripper_closed,
-        )
-        self.link.publish_valve_command(cmd)
-        if self.on_command is not None:
-            self.on_command(cmd)
+        self._send(pressure)
         if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
-        self.last_command = cmd
         self.mode, self.faults = mode, faults
         self._track_faults(now_ns, faults)
         if self.seq % self.telemetry_every == 0:
-            state = self.telemetry(now_ns)
-            self.link.publish_telemetry(state)
-            if self.on_telemetry is not None:
-                self.on_telemetry(state)
+            self._publish_telemetry(now_ns)
+
+    def _send(self, pressure_pa: Array | list[float]) -> None:
+        """Publish the valve command; `seq` counts published commands only (a gap on the
+        wire is a lost command, never one that failed validation here)."""
+        cmd = ValveCommand(
+            seq=self.seq + 1,
+            t_ns=time.time_ns(),
+            pressure_pa=as_floats(pressure_pa),
+            gripper_closed=self.gripper_closed,
+        )
+        self.link.publish_valve_command(cmd)
+        self.seq = cmd.seq
+        self.last_command = cmd
+        if self.on_command is not None:
+            self.on_command(cmd)
+
+    def _publish_telemetry(self, now_ns: int) -> None:
+        state = self.telemetry(now_ns)
+        self.link.publish_telemetry(state)
+        if self.on_telemetry is not None:
+            self.on_telemetry(state)
 
     def publish_now(self) -> None:
         """Run a step at once (e.g. to send the safe state right after an e-stop)."""
@@ -430,36 +439,40 @@ class ControlLoop:
 
         An error in a step is a bug (ours or a dependency's), and no step after it can be
         trusted. So it latches `STEP_FAILED`, all channels are vented at once, and the loop
-        goes on ticking. Without this, the loop would die and the last pressures would stay
-        on until the bridge's watchdog vented them, with the server still up and unable to
-        command. Logged with its traceback, at most once every `STEP_ERROR_LOG_S`."""
+        goes on ticking. The failure is shown as any fault is: mode, faults, a fault event
+        and telemetry (each tried on its own: the error may be in one of them). Without
+        this, the loop would die and the last pressures would stay on until the bridge's
+        watchdog vented them, with the server still up and unable to command. Each kind of
+        error is logged with its traceback at most once every `STEP_ERROR_LOG_S`."""
         try:
             self.step(now_ns)
         except Exception as exc:
             self.stats.step_errors += 1
             self.latch(STEP_FAILED)
-            if now_ns - self._step_error_logged_ns >= STEP_ERROR_LOG_S * 1e9:
-                self._step_error_logged_ns = now_ns
-                _log.exception("control step failed (%d so far): %s", self.stats.step_errors, exc)
-            self._vent()
+            count = self.stats.step_errors
+            self._log_error(now_ns, "control step failed (%d so far): %s", count, exc)
+            self.mode = "estop" if self.estop else "safe"
+            self.faults = list(self.latched)
+            n = self.controller.robot.n_channels
+            sent = self._try(now_ns, "the safe state", lambda: self._send([0.0] * n))
+            self._try(now_ns, "the fault", lambda: self._track_faults(now_ns, self.faults))
+            if not sent or self.seq % self.telemetry_every == 0:
+                self._try(now_ns, "telemetry", lambda: self._publish_telemetry(now_ns))
 
-    def _vent(self) -> None:
-        """Publish the safe state (all channels 0 Pa, the gripper as it is) outside `step`."""
-        self.seq += 1
-        cmd = ValveCommand(
-            seq=self.seq,
-            t_ns=time.time_ns(),
-            pressure_pa=[0.0] * self.controller.robot.n_channels,
-            gripper_closed=self.gripper_closed,
-        )
+    def _try(self, now_ns: int, what: str, action: Callable[[], None]) -> bool:
+        """`action()` after a failed step; False (logged) if it failed too."""
         try:
-            self.link.publish_valve_command(cmd)
-        except Exception:  # the link itself is broken: the bridge's watchdog vents
-            _log.exception("could not publish the safe state")
-            return
-        self.last_command = cmd
-        self.mode = "safe"
-        self.faults = list(self.latched)
+            action()
+        except Exception as exc:  # the link itself may be broken: the bridge's watchdog vents
+            self._log_error(now_ns, f"after a failed step, {what} failed too: %s", exc)
+            return False
+        return True
+
+    def _log_error(self, now_ns: int, message: str, *args: object) -> None:
+        """`_log.exception`, at most once every `STEP_ERROR_LOG_S` per `message`."""
+        if now_ns - self._error_logged_ns.get(message, -(2**62)) >= STEP_ERROR_LOG_S * 1e9:
+            self._error_logged_ns[message] = now_ns
+            _log.exception(message, *args)
 
     def telemetry(self, now_ns: int) -> TelemetryState:
         """The current state as the wire and the API show it."""

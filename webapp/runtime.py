@@ -374,8 +374,10 @@ class Runtime:
                     "cannot re-arm: no mocap estimate of the arm yet (is the mocap bridge "
                     "running? see GET /api/health)"
                 )
-            # + one period: a frame that arrived since the last tick is not taken yet.
-            if age > control.hold_after_s() + control.period_ns * 1e-9:
+            # + one period: a frame that arrived since the last tick is not taken yet (never
+            # past the safe-state latch's age, which slow loop rates would reach).
+            fresh_s = min(control.hold_after_s() + control.period_ns * 1e-9, control.stale_safe_s)
+            if age > fresh_s:
                 return (
                     f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
                     "ago); re-arming needs live frames (see GET /api/health)"

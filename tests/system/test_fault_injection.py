@@ -281,13 +281,15 @@ def test_mocap_drops_delays_and_freezes(served: Served) -> None:
         report(f"freeze 1 s (attempt {attempt})", log)
         t_latch, text = latched(log)[0]
         print(f"freeze 1 s: safe {t_latch * 1e3:.0f} ms after injection (seen {t_safe * 1e3:.0f})")
+        # Safe and vented, on every attempt.
+        assert text.startswith("mocap stale")
+        assert served.control.mode == "safe"
+        assert served.control.last_command.pressure_pa == [0.0] * 8
         try:
             # Age counts from the last fresh frame, which arrived up to a frame period (5 ms)
             # before the injection: the latch comes 0.5 s after it, so ≥ 0.495 s after t0
             # (a bridge stall just before the injection moves that frame earlier: retried).
-            assert text.startswith("mocap stale") and 0.495 <= t_latch <= 0.65
-            assert served.control.mode == "safe"
-            assert served.control.last_command.pressure_pa == [0.0] * 8
+            assert 0.495 <= t_latch <= 0.65, t_latch
             break
         except AssertionError:
             if attempt == ATTEMPTS:

@@ -37,10 +37,12 @@ from hw.link import Link, age_s
 from hw.messages import (
     MocapBody,
     MocapFrame,
+    TelemetryState,
     ValveCommand,
     ValveState,
     decode_valve_command,
     validate_telemetry_state,
+    validate_valve_command,
 )
 from hw.session import ZenohSettings, open_session
 from hw.sim.config import PlantConfig
@@ -130,6 +132,8 @@ class RecordingLoop(ControlLoop):
     steps_seen: list[Step]
     slow_at_step: int | None = None
     fail_at_step: int | None = None
+    failed_after_seq = 0
+    """The seq of the command the failing step had sent before it raised."""
     misses_before_slow: int | None = None
 
     misses_after_slow: int | None = None
@@ -148,6 +152,7 @@ class RecordingLoop(ControlLoop):
             self.slow_s = time.monotonic() - t0
         if self.fail_at_step is not None and self.stats.steps >= self.fail_at_step:
             self.fail_at_step = None
+            self.failed_after_seq = self.seq
             raise RuntimeError("injected: a bug in the step")
 
 
@@ -345,7 +350,7 @@ def test_a_step_that_raises_vents_and_the_loop_ticks_on(
             await start_bridge(h, spawn_bridge, endpoint)
             h.loop.fail_at_step = h.loop.stats.steps + 20
             await wait_until(lambda: h.loop.stats.step_errors == 1, "the failing step", 3.0)
-            failed_seq = h.loop.seq
+            failed_seq = h.loop.failed_after_seq
             steps0 = h.loop.stats.steps
             await asyncio.sleep(0.5)
             steps1 = h.loop.stats.steps
@@ -354,9 +359,12 @@ def test_a_step_that_raises_vents_and_the_loop_ticks_on(
             h.loop.clear_latched()
             await wait_until(lambda: h.loop.mode == "holding", "holding after re-arm", 3.0)
 
-        vent = next(c for c, _ in received if c.seq == failed_seq)
+        # The failing step's own command held the arm; the next one, sent by the guard, vents.
+        held = next(c for c, _ in received if c.seq == failed_seq)
+        assert any(p > 0 for p in held.pressure_pa)
+        vent = next(c for c, _ in received if c.seq == failed_seq + 1)
         assert vent.pressure_pa == [0.0] * N
-        after = [c for c, _ in received if c.seq >= failed_seq]
+        after = [c for c, _ in received if c.seq > failed_seq]
         assert len(after) > 50 and all(p == 0.0 for c in after for p in c.pressure_pa)
         assert (steps1 - steps0) / (0.5 * RATE_HZ) > 0.8
         assert mode == "safe" and faults == [STEP_FAILED]
@@ -376,6 +384,7 @@ class FakeLink:
         self.valves_alive = True
         self.is_open = False  # events are not published
         self.commands: list[ValveCommand] = []
+        self.telemetry: list[TelemetryState] = []
 
     def deliver(self, frame: MocapFrame, arrival_ns: int) -> None:
         self.latest_mocap = (frame, arrival_ns)
@@ -386,10 +395,12 @@ class FakeLink:
         return (now_ns - self.latest_mocap[1]) * 1e-9
 
     def publish_valve_command(self, cmd: ValveCommand) -> None:
+        validate_valve_command(cmd, N)  # as `Link` does: raises, nothing sent
         self.commands.append(cmd)
 
-    def publish_telemetry(self, state: object) -> None:
-        pass
+    def publish_telemetry(self, state: TelemetryState) -> None:
+        validate_telemetry_state(state, N)
+        self.telemetry.append(state)
 
 
 class Stepper:
@@ -686,3 +697,61 @@ def test_guarded_step_turns_an_error_into_the_latched_safe_state(stepper: Steppe
     stepper.loop.clear_latched()
     stepper.tick()
     assert stepper.loop.mode == "holding" and any(p > 0 for p in stepper.pressures)
+
+
+def test_a_step_failing_every_tick_is_shown_like_any_fault(stepper: Stepper) -> None:
+    """The estimator raising on every frame: each tick vents (consecutive seq), the fault
+    is raised once as an event, telemetry goes on at its rate, and the mode is safe."""
+    events: list[tuple[str, bool]] = []
+    stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
+
+    def broken(*args: object, **kw: object) -> object:
+        raise ValueError("injected")
+
+    stepper.loop.estimator.update = broken  # type: ignore[method-assign]
+    seq0, states0 = stepper.loop.seq, len(stepper.link.telemetry)
+    for _ in range(40):
+        stepper.now_ns += 5_000_000
+        stepper.frame()
+        stepper.loop.guarded_step(stepper.now_ns)
+    assert stepper.loop.stats.step_errors == 40
+    sent = stepper.link.commands[-40:]
+    assert [c.seq for c in sent] == list(range(seq0 + 1, seq0 + 41))
+    assert all(c.pressure_pa == [0.0] * N for c in sent)
+    assert events == [(STEP_FAILED, True)]
+    states = stepper.link.telemetry[states0:]
+    assert len(states) == 40 // stepper.loop.telemetry_every
+    assert states[-1].mode == "safe" and states[-1].faults == [STEP_FAILED]
+
+
+def test_a_command_refused_by_validation_leaves_no_seq_gap(stepper: Stepper) -> None:
+    """A non-finite controller output is refused by the link's validation (nothing sent);
+    the vent that follows takes the next seq, so the wire shows no lost command."""
+    seq0 = stepper.loop.seq
+    step = stepper.loop.controller.step
+
+    def nan_output(*args: object, **kw: object) -> object:
+        out = step(*args, **kw)  # type: ignore[arg-type]
+        out.pressure_pa[0] = float("nan")
+        return out
+
+    stepper.loop.controller.step = nan_output  # type: ignore[method-assign]
+    stepper.now_ns += 5_000_000
+    stepper.frame()
+    stepper.loop.guarded_step(stepper.now_ns)
+    assert stepper.link.commands[-1].seq == seq0 + 1 == stepper.loop.seq
+    assert stepper.link.commands[-1].pressure_pa == [0.0] * N
+    assert stepper.loop.latched == [STEP_FAILED]
+
+
+def test_a_failed_step_during_an_estop_stays_estop(stepper: Stepper) -> None:
+    stepper.loop.estop = True
+
+    def broken(*args: object, **kw: object) -> object:
+        raise ValueError("injected")
+
+    stepper.loop.estimator.update = broken  # type: ignore[method-assign]
+    stepper.now_ns += 5_000_000
+    stepper.frame()
+    stepper.loop.guarded_step(stepper.now_ns)
+    assert stepper.loop.mode == "estop" and stepper.pressures == [0.0] * N

@@ -14,18 +14,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
-# A parent that starts the simulator toward `port`, prints its pid, and exits after `life_s`.
+# A parent that starts the simulator toward `port` (its stderr into `log`), prints its pid,
+# and exits when told to (a line on stdin).
 PARENT = textwrap.dedent(
     """
-    import os, subprocess, sys, time
-    port, life_s = sys.argv[1], float(sys.argv[2])
+    import os, subprocess, sys
+    port, log = sys.argv[1], sys.argv[2]
     child = subprocess.Popen(
         [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", "lifetime",
          "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--parent-pid", str(os.getpid())],
-        stderr=subprocess.DEVNULL,
+        stderr=open(log, "w"),
     )
     print(child.pid, flush=True)
-    time.sleep(life_s)
+    sys.stdin.readline()
     """
 )
 
@@ -38,24 +39,36 @@ def _running(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_the_simulator_ends_with_its_parent_while_blocked_in_a_zenoh_open() -> None:
+def test_the_simulator_ends_with_its_parent_while_blocked_in_a_zenoh_open(
+    tmp_path: Path,
+) -> None:
     """Toward a peer that accepts TCP and never answers, the simulator's Zenoh open blocks
     for seconds; its parent dying then still ends it at once (with a SIGTERM handler it
     lived on for ~7 s, until the open gave up)."""
+    log = tmp_path / "bridge.stderr"
     with socket.socket() as silent:
         silent.bind(("127.0.0.1", 0))
         silent.listen(8)
         port = silent.getsockname()[1]
         parent = subprocess.Popen(
-            [sys.executable, "-c", PARENT, str(port), "3.0"],
+            [sys.executable, "-c", PARENT, str(port), str(log)],
             cwd=ROOT,
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
         )
-        assert parent.stdout is not None
+        assert parent.stdin is not None and parent.stdout is not None
         child = int(parent.stdout.readline())
         try:
-            parent.wait(30)
+            deadline = time.monotonic() + 30.0
+            while "connecting to" not in log.read_text():  # printed just before the open
+                assert _running(child) and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.05)
+            time.sleep(0.5)
+            assert _running(child) and "stopped" not in log.read_text()  # inside the open
+            parent.stdin.write("end\n")
+            parent.stdin.flush()
+            parent.wait(10)
             t_end = time.monotonic()
             while _running(child) and time.monotonic() - t_end < 5.0:
                 time.sleep(0.02)
@@ -64,5 +77,7 @@ def test_the_simulator_ends_with_its_parent_while_blocked_in_a_zenoh_open() -> N
             print(f"\nsimulator gone {gone_s * 1e3:.0f} ms after its parent ended")
             assert gone_s < 1.0
         finally:
+            if parent.poll() is None:
+                parent.kill()
             if _running(child):
                 subprocess.run(["kill", "-9", str(child)], check=False)

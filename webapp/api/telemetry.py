@@ -11,6 +11,7 @@ one.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -27,6 +28,10 @@ HEARTBEAT_S = 2.0
 """Longest silence on a stream before a heartbeat comment [s]."""
 RETRY_MS = 1000
 """Reconnection delay the stream asks `EventSource` clients for [ms]."""
+SORT_WINDOW_S = 0.5
+"""States older than the first are dropped only this long after the stream starts [s]: the
+states queued before it arrive within milliseconds, and `t_ns` is wall-clock time, which
+may step back (NTP), so a filter kept for good could silence the stream."""
 
 
 async def subscription(runtime: RuntimeDep) -> AsyncIterator[asyncio.Queue[TelemetryState]]:
@@ -58,10 +63,10 @@ async def stream(
     closing: asyncio.Event = request.app.state.streams_closing
     try:
         yield ServerSentEvent(comment="sopra telemetry", retry=RETRY_MS)
-        sent_ns = 0
+        first_ns, sorting_until = 0, time.monotonic() + SORT_WINDOW_S
         if runtime.control is not None:
             first = runtime.state()
-            sent_ns = first.t_ns
+            first_ns = first.t_ns
             yield _event(first)
         while not closing.is_set():
             try:
@@ -69,9 +74,8 @@ async def stream(
             except TimeoutError:
                 yield ServerSentEvent(comment="heartbeat")
                 continue
-            if state.t_ns <= sent_ns:
+            if state.t_ns <= first_ns and time.monotonic() < sorting_until:
                 continue  # queued before the fresh first state was taken: older than it
-            sent_ns = state.t_ns
             yield _event(state)
     finally:
         runtime.unsubscribe(queue)
