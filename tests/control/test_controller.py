@@ -31,11 +31,25 @@ def _sym(a: list[float]) -> np.ndarray:
 @given(a=st.lists(entry, min_size=6, max_size=6))
 def test_smallest_eigenvalue_matches_numpy(a: list[float]) -> None:
     """The closed form equals numpy's smallest eigenvalue to 1e-7 of the spectral radius
-    (the trigonometric method loses half the digits only at repeated eigenvalues)."""
+    (the trigonometric method loses half the digits only at repeated eigenvalues).
+
+    Two LAPACK routines serve as oracles, and the closed form must match at least one.
+    `eigvalsh` alone is wrong by 1e-6 on entries near 1e-143: a CI run found
+    [[ε, 1, 2], [1, ε, 0], [2, 0, 0]], whose smallest eigenvalue is −√5, which the closed form
+    and the general `eigvals` give."""
     M = _sym(a)
-    expected = np.linalg.eigvalsh(M)[0]
-    scale = max(1.0, float(np.abs(np.linalg.eigvalsh(M)).max()))
-    assert smallest_eigenvalue_sym3(M.tolist()) == pytest.approx(expected, abs=1e-7 * scale)
+    got = smallest_eigenvalue_sym3(M.tolist())
+    symmetric = np.linalg.eigvalsh(M)
+    general = float(np.linalg.eigvals(M).real.min())
+    tol = 1e-7 * max(1.0, float(np.abs(symmetric).max()))
+    assert abs(got - symmetric[0]) <= tol or abs(got - general) <= tol, (got, symmetric, general)
+
+
+def test_smallest_eigenvalue_where_eigvalsh_is_off() -> None:
+    """The CI example: tiny diagonal entries, smallest eigenvalue −√5."""
+    e = 1.195604359225624e-143
+    M = [[e, 1.0, 2.0], [1.0, e, 0.0], [2.0, 0.0, 0.0]]
+    assert smallest_eigenvalue_sym3(M) == pytest.approx(-math.sqrt(5.0), abs=1e-12)
 
 
 @pytest.mark.parametrize(
