@@ -453,9 +453,20 @@ class Stepper:
                 self.frame(**kw)  # type: ignore[arg-type]
             self.loop.step(self.now_ns)
 
+    def guarded_tick(self) -> None:
+        """5 ms on, a new frame, and a step through `guarded_step` (as the loop runs it)."""
+        self.now_ns += 5_000_000
+        self.frame()
+        self.loop.guarded_step(self.now_ns)
+
     @property
     def pressures(self) -> list[float]:
         return self.link.commands[-1].pressure_pa
+
+
+def injected_error(*args: object, **kw: object) -> object:
+    """Stands in for a controller or estimator method with a bug."""
+    raise ValueError("injected")
 
 
 @pytest.fixture
@@ -677,13 +688,8 @@ def test_guarded_step_turns_an_error_into_the_latched_safe_state(stepper: Steppe
     stepper.loop.gripper_closed = True
     step = stepper.loop.controller.step
 
-    def broken(*args: object, **kw: object) -> object:
-        raise FloatingPointError("injected")
-
-    stepper.loop.controller.step = broken  # type: ignore[method-assign]
-    stepper.now_ns += 5_000_000
-    stepper.frame()
-    stepper.loop.guarded_step(stepper.now_ns)
+    stepper.loop.controller.step = injected_error  # type: ignore[method-assign]
+    stepper.guarded_tick()
     assert stepper.loop.stats.step_errors == 1
     assert stepper.loop.stats.summary()["step_errors"] == 1
     assert stepper.loop.latched == [STEP_FAILED] and stepper.loop.mode == "safe"
@@ -705,15 +711,10 @@ def test_a_step_failing_every_tick_is_shown_like_any_fault(stepper: Stepper) -> 
     events: list[tuple[str, bool]] = []
     stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
 
-    def broken(*args: object, **kw: object) -> object:
-        raise ValueError("injected")
-
-    stepper.loop.estimator.update = broken  # type: ignore[method-assign]
+    stepper.loop.estimator.update = injected_error  # type: ignore[method-assign]
     seq0, states0 = stepper.loop.seq, len(stepper.link.telemetry)
     for _ in range(40):
-        stepper.now_ns += 5_000_000
-        stepper.frame()
-        stepper.loop.guarded_step(stepper.now_ns)
+        stepper.guarded_tick()
     assert stepper.loop.stats.step_errors == 40
     sent = stepper.link.commands[-40:]
     assert [c.seq for c in sent] == list(range(seq0 + 1, seq0 + 41))
@@ -736,9 +737,7 @@ def test_a_command_refused_by_validation_leaves_no_seq_gap(stepper: Stepper) -> 
         return out
 
     stepper.loop.controller.step = nan_output  # type: ignore[method-assign]
-    stepper.now_ns += 5_000_000
-    stepper.frame()
-    stepper.loop.guarded_step(stepper.now_ns)
+    stepper.guarded_tick()
     assert stepper.link.commands[-1].seq == seq0 + 1 == stepper.loop.seq
     assert stepper.link.commands[-1].pressure_pa == [0.0] * N
     assert stepper.loop.latched == [STEP_FAILED]
@@ -746,12 +745,6 @@ def test_a_command_refused_by_validation_leaves_no_seq_gap(stepper: Stepper) -> 
 
 def test_a_failed_step_during_an_estop_stays_estop(stepper: Stepper) -> None:
     stepper.loop.estop = True
-
-    def broken(*args: object, **kw: object) -> object:
-        raise ValueError("injected")
-
-    stepper.loop.estimator.update = broken  # type: ignore[method-assign]
-    stepper.now_ns += 5_000_000
-    stepper.frame()
-    stepper.loop.guarded_step(stepper.now_ns)
+    stepper.loop.estimator.update = injected_error  # type: ignore[method-assign]
+    stepper.guarded_tick()
     assert stepper.loop.mode == "estop" and stepper.pressures == [0.0] * N
