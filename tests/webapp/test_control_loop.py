@@ -218,8 +218,11 @@ async def start_bridge(h: Harness, spawn: Callable[..., BridgeProcess], endpoint
 def test_commands_have_consecutive_seq_and_stats_are_real(
     endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
 ) -> None:
-    """At 200 Hz for 2 s: valves/cmd arrive with seq +1 each, steps = rate × time (±10 %),
-    compute time p50 > 0; the loop is 'safe' (vented) before frames, then 'holding'."""
+    """At 200 Hz for 2 s: the loop sends valves/cmd with seq +1 each and the observer gets
+    them in order, all but 1 % at most (the command publisher drops rather than blocks the
+    loop when Zenoh's queue is full: CongestionControl.DROP, seen once in a stall of a loaded
+    CI machine); steps = rate × time (±10 %), compute time p50 > 0; the loop is 'safe'
+    (vented) before frames, then 'holding'."""
 
     async def main() -> None:
         async with running_loop(endpoint, description) as h:
@@ -234,6 +237,7 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             policy_running = os.sched_getscheduler(0)  # the loop runs on this thread
             modes = h.modes()
             safe_cmds = [s for s in h.loop.steps_seen if s.mode == "safe"]
+            sent_seqs = [s.seq for s in h.loop.steps_seen]
 
         rate = (steps1 - steps0) / (t1 - t0)
         window = received[n0:]
@@ -248,7 +252,10 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             f"{summary['mocap_to_command_us']['p50']:.0f} µs"
         )
         assert abs(rate / RATE_HZ - 1.0) <= 0.10
-        assert set(gaps) == {1}, f"seq gaps {sorted(set(gaps))}"
+        assert sent_seqs == list(range(sent_seqs[0], sent_seqs[0] + len(sent_seqs)))
+        assert min(gaps) == 1, f"out of order or repeated: {sorted(set(gaps))}"
+        lost = sum(g - 1 for g in gaps)
+        assert lost <= max(2, 0.01 * len(received)), f"{lost} commands lost on the wire"
         # Every executed step published one command; skipped ticks count as misses instead.
         assert len(window) >= (steps1 - steps0) - summary["misses"] - 2
         assert summary["compute_us"]["p50"] > 0
