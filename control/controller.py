@@ -58,20 +58,22 @@ def smallest_eigenvalue_sym3(m: list[list[float]]) -> float:
 
 
 def inverse3(m: list[list[float]]) -> Array:
-    """Inverse of a regular 3×3 matrix by its adjugate."""
-    (a, b, c), (d, e, f), (g, h, i) = m
+    """Inverse of a regular 3×3 matrix by its adjugate, computed on the matrix scaled to a
+    largest entry of 1 (inv(M) = inv(M/s)/s): entries near 1e-250 or 1e250 would under- or
+    overflow the determinant, the cube of their size."""
+    s = max(abs(x) for row in m for x in row)
+    if s == 0.0 or not math.isfinite(s):
+        return np.full((3, 3), np.nan)
+    (a, b, c), (d, e, f), (g, h, i) = ([x / s for x in row] for row in m)
     A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
     det = a * A + b * B + c * C
-    return (
-        np.array(
-            [
-                [A, -(b * i - c * h), b * f - c * e],
-                [B, a * i - c * g, -(a * f - c * d)],
-                [C, -(a * h - b * g), a * e - b * d],
-            ]
-        )
-        / det
-    )
+    return np.array(
+        [
+            [A, -(b * i - c * h), b * f - c * e],
+            [B, a * i - c * g, -(a * f - c * d)],
+            [C, -(a * h - b * g), a * e - b * d],
+        ]
+    ) / (det * s)
 
 
 @dataclass(frozen=True)

@@ -94,6 +94,13 @@ def test_inverse3_matches_numpy(a: list[float]) -> None:
     np.testing.assert_allclose(inv, np.linalg.inv(M), atol=1e-9 * cond * np.abs(inv).max())
 
 
+def test_inverse3_of_tiny_and_huge_entries() -> None:
+    """A CI example, 1.6e-251 times the identity, and its 1e250 mirror: the determinant
+    alone would underflow to 0 or overflow to inf; the scaled inverse is exact."""
+    for scale in (1.5909518327989493e-251, 1e250):
+        np.testing.assert_allclose(inverse3((np.eye(3) * scale).tolist()), np.eye(3) / scale)
+
+
 # --- the controller on the model -------------------------------------------------------------
 
 

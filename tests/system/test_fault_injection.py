@@ -400,11 +400,18 @@ def test_killed_server_vents_and_restart_holds(tmp_path: Path) -> None:
         with lock:
             states.append((time.monotonic_ns(), state))
 
+    commands: list[int] = []
+
+    def on_command(sample: zenoh.Sample) -> None:
+        with lock:
+            commands.append(time.monotonic_ns())
+
     restarted: ServeProcess | None = None
     try:
         bridge.connect()
         assert bridge.session is not None
         sub = bridge.session.declare_subscriber(KEYS.valves_state, on_state)
+        cmd_sub = bridge.session.declare_subscriber(KEYS.valves_cmd, on_command)
         wait_for(
             lambda: (s := server.state()) and s["mode"] == "holding" and not s["faults"],
             90,
@@ -425,9 +432,16 @@ def test_killed_server_vents_and_restart_holds(tmp_path: Path) -> None:
                 )
 
         t_vent = wait_for(vented, 2.0, "the bridge to vent")
-        delay = (t_vent - t_kill) * 1e-9
-        print(f"\nserver killed: bridge reports '{WATCHDOG_FAULT}' after {delay * 1e3:.0f} ms")
-        assert 0.08 <= delay <= 0.25  # ~100 ms idle; the bridge's own loop starves when loaded
+        with lock:
+            t_last = max(t for t in commands if t <= t_vent)
+        delay, silence = (t_vent - t_kill) * 1e-9, (t_vent - t_last) * 1e-9
+        print(
+            f"\nserver killed: bridge reports '{WATCHDOG_FAULT}' after {delay * 1e3:.0f} ms, "
+            f"{silence * 1e3:.0f} ms after the last command seen"
+        )
+        # The watchdog counts from the last command, which a stalled server may have sent
+        # well before the kill; the bridge's own loop starves when the machine is loaded.
+        assert 0.08 <= silence <= 0.25 and 0.0 < delay <= 0.25
         time.sleep(1.5)  # the arm sags to the vented pose
         with lock:
             assert max(states[-1][1].pressure_pa) < 100.0
@@ -464,6 +478,7 @@ def test_killed_server_vents_and_restart_holds(tmp_path: Path) -> None:
         with lock:
             assert all(s.fault is None for _, s in states[n0:])  # commands flow again
         sub.undeclare()
+        cmd_sub.undeclare()
     finally:
         for proc in (restarted, server):
             if proc is not None:

@@ -105,35 +105,45 @@ def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) ->
     """The 3D view loads in headless Chromium and the screenshot is not blank."""
     from PIL import Image
 
-    shot = tmp_path / "viewer.png"
-    profile = tempfile.mkdtemp()
-    subprocess.run(
-        [
-            CHROMIUM,
-            "--headless",
-            "--no-sandbox",
-            "--use-gl=swiftshader",
-            "--enable-unsafe-swiftshader",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-            f"--user-data-dir={profile}",
-            "--window-size=1280,800",
-            "--virtual-time-budget=15000",
-            f"--screenshot={shot}",
-            served.viewer,
-        ],
-        capture_output=True,
-        timeout=120,
-        env={**os.environ, "HOME": profile},
-    )
-    assert shot.exists(), "chromium wrote no screenshot"
-    image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
-    # Not blank: many distinct colours and real contrast, not one flat background.
-    colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
+    def screenshot(attempt: int) -> tuple[int, float]:
+        shot = tmp_path / f"viewer{attempt}.png"
+        profile = tempfile.mkdtemp()
+        subprocess.run(
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--use-gl=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                f"--user-data-dir={profile}",
+                "--window-size=1280,800",
+                "--virtual-time-budget=15000",
+                f"--screenshot={shot}",
+                served.viewer,
+            ],
+            capture_output=True,
+            timeout=120,
+            env={**os.environ, "HOME": profile},
+        )
+        assert shot.exists(), "chromium wrote no screenshot"
+        image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+        colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
+        print(f"\nviewer screenshot {attempt}: {colours} colours, std {image.std():.1f}")
+        return colours, float(image.std())
+
+    # Not blank: many distinct colours and real contrast, not one flat background. On a
+    # loaded machine software GL may not have drawn the whole scene in the time budget
+    # (once: 9.97 against ~26 here), so a second screenshot is allowed.
+    for attempt in (1, 2):
+        colours, std = screenshot(attempt)
+        if colours > 200 and std > 10.0:
+            break
     assert colours > 200, f"only {colours} colours: the page looks blank"
-    assert image.std() > 10.0
+    assert std > 10.0, f"contrast {std:.1f}: the scene looks empty"
 
 
 def test_rest_pick_and_place_moves_the_object(served: Served) -> None:
