@@ -25,6 +25,7 @@ from viser_ws_client import BrowserClient, is_gui_value, is_position
 
 from webapp.tasks import FINAL
 from webapp.viewer.arm_view import SEGMENTS_NAME
+from webapp.viewer.pick_plan import SIDE_STEP_M
 from webapp.viewer.viewer import LOOK_AT_M, Viewer
 
 pytestmark = pytest.mark.timeout(60)
@@ -210,7 +211,10 @@ def test_trajectory_button_runs_the_shape_and_draws_its_reference(live: LiveSyst
 
 
 def test_pick_place_button_picks_the_object_where_mocap_sees_it(live: LiveSystem) -> None:
-    """Pick-and-place picks the object at its mocap position and places it in a tape roll."""
+    """Pick-and-place picks the object at its mocap position and places it as
+    `webapp.viewer.pick_plan` says: into a tape roll, or 8 cm aside on the table when no roll
+    can take it (the object already stands in one, or no roll's waypoints are reachable:
+    seen once in CI, after earlier tests of this module had moved things)."""
     runner = live.runner
     assert runner is not None
     known = {t.id for t in runner.list()}
@@ -227,10 +231,13 @@ def test_pick_place_button_picks_the_object_where_mocap_sees_it(live: LiveSystem
         assert task.kind == "pick_place"
         assert np.linalg.norm(np.subtract(task.spec["pick_m"], objects["object"].position_m)) < 3e-3
         rolls = [o for o in objects.values() if o.kind == "container"]
-        assert any(
-            np.linalg.norm(np.subtract(task.spec["place_m"][:2], r.position_m[:2])) < 3e-3
-            for r in rolls
-        )
+        place, pick = np.array(task.spec["place_m"]), np.array(task.spec["pick_m"])
+        in_roll = [
+            r.name for r in rolls if np.linalg.norm(place[:2] - np.array(r.position_m[:2])) < 3e-3
+        ]
+        aside_m = float(np.linalg.norm(place[:2] - pick[:2]))
+        print(f"\nplace {np.round(place, 3).tolist()}: in {in_roll or 'no roll'}, {aside_m:.3f} m")
+        assert in_roll or abs(aside_m - SIDE_STEP_M) < 1e-6, (place, pick, objects)
     finally:
         cancel_all(live)
 
