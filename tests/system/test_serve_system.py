@@ -18,6 +18,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from sopra_test_support import process_running
 
 ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -221,15 +222,6 @@ def _children(pid: int) -> list[int]:
     return [int(c) for c in path.read_text().split()] if path.exists() else []
 
 
-def _running(pid: int) -> bool:
-    """The process exists and has not exited (a zombie waits only to be reaped)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_kill9_of_the_server_ends_its_simulator_too() -> None:
     """After kill -9 of `sopra serve` its `sopra bridge sim` child does not live on (an
@@ -254,16 +246,16 @@ def test_kill9_of_the_server_ends_its_simulator_too() -> None:
             time.sleep(0.1)
         bridge = kids[0]
         time.sleep(1.0)  # the simulator is past its start-up
-        assert _running(bridge)
+        assert process_running(bridge)
         proc.kill()
         proc.wait(10)
         deadline = time.monotonic() + 5.0
-        while _running(bridge) and time.monotonic() < deadline:
+        while process_running(bridge) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not _running(bridge), "the simulator lives on after its server was killed"
+        assert not process_running(bridge), "the simulator lives on after its server was killed"
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        if bridge is not None and _running(bridge):
+        if bridge is not None and process_running(bridge):
             os.kill(bridge, signal.SIGKILL)

@@ -3,6 +3,8 @@ even while its main thread is blocked in native code."""
 
 from __future__ import annotations
 
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -11,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from sopra_test_support import process_running
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,13 +32,6 @@ PARENT = textwrap.dedent(
     sys.stdin.readline()
     """
 )
-
-
-def _running(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except OSError:
-        return False
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
@@ -62,22 +58,22 @@ def test_the_simulator_ends_with_its_parent_while_blocked_in_a_zenoh_open(
         try:
             deadline = time.monotonic() + 30.0
             while "connecting to" not in log.read_text():  # printed just before the open
-                assert _running(child) and time.monotonic() < deadline, log.read_text()
+                assert process_running(child) and time.monotonic() < deadline, log.read_text()
                 time.sleep(0.05)
             time.sleep(0.5)
-            assert _running(child) and "stopped" not in log.read_text()  # inside the open
+            assert process_running(child) and "stopped" not in log.read_text()  # inside the open
             parent.stdin.write("end\n")
             parent.stdin.flush()
             parent.wait(10)
             t_end = time.monotonic()
-            while _running(child) and time.monotonic() - t_end < 5.0:
+            while process_running(child) and time.monotonic() - t_end < 5.0:
                 time.sleep(0.02)
             gone_s = time.monotonic() - t_end
-            assert not _running(child), "the simulator outlived its parent by 5 s"
+            assert not process_running(child), "the simulator outlived its parent by 5 s"
             print(f"\nsimulator gone {gone_s * 1e3:.0f} ms after its parent ended")
             assert gone_s < 1.0
         finally:
             if parent.poll() is None:
                 parent.kill()
-            if _running(child):
-                subprocess.run(["kill", "-9", str(child)], check=False)
+            if process_running(child):
+                os.kill(child, signal.SIGKILL)
