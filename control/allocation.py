@@ -40,7 +40,8 @@ class Allocation(NamedTuple):
 
 
 class Allocator:
-    """Allocation for one actuation matrix A (nq × n_channels) in DESIGN.md's channel order."""
+    """Allocation for one actuation matrix A (nq × n_channels) in the channel order of
+    docs/architecture.md, "Conventions"."""
 
     def __init__(self, A: Array, limits_pa: Array) -> None:
         self.A = np.asarray(A, dtype=float)

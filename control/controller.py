@@ -1,26 +1,11 @@
 """Task-space inverse-dynamics controller with bounded pressure allocation (paper eqs. 5–8).
 
-    ẍ_ref = ẍ_des + k_p·sat(x_des − x) + k_d·(ẋ_des − ẋ) + k_i·∫sat(x_des − x)      (eq. 5)
-    q̈_ref = J⁺(ẍ_ref − J̇q̇) + (I − J⁺J)·q̈_null                                     (eq. 6)
-    τ     = B q̈_ref + K q + D q̇ + c + g                                              (eq. 8)
-    p     = bounded allocation of τ (`control.allocation`), PAM fed p_s(q, q̇)
+`Controller.step` turns the measured state and a `Reference` into channel pressures: a
+saturated task-space PID, a damped pseudo-inverse with a nullspace posture term, inverse
+dynamics, then `control.allocation` with the PAM fed its static pressure; it also reports
+saturation and targets it cannot reach. `Gains` holds every gain and limit.
 
-Beyond the paper: J⁺ is damped near singularities (the straight arm without the prismatic
-joint cannot move its tip vertically); the integral term (frozen while allocation
-saturates) removes the steady offset the plant's mismatch leaves; the nullspace term adds a
-weak pull toward a relaxed posture to the paper's damping −k_d q̇, because the model's K is
-cancelled in τ and a real arm softer than its model would otherwise drift in the nullspace.
-With the prismatic joint disabled it is held at its extension by a joint PD and the task
-uses the arm coordinates only.
-
-PAM feedforward: eq. 2's static pressure changes by the gap between the contraction and
-relaxation curves (≈ 26 kPa) across a ±5 mm/s velocity band, a velocity-dependent force of
-≈ 235 N·s/m on a 0.4 kg stage. Feeding it the mocap velocity estimate (≈ 40 ms behind) makes
-the cancellation act like a much heavier stage, and with the integral the stage hunts
-(several mm, tens of kPa, even on an exact plant). So the PAM's actuation mode is tracked
-here: the stage velocity from an observer that predicts with the commanded acceleration
-(no lag for the motion the controller makes) and corrects with the measured extension, and
-the mode following eq. 2's weight of that velocity with the PAM's own lag `pam_mode_time_s`.
+Why: docs/architecture.md, "Controller".
 """
 
 from __future__ import annotations
@@ -260,7 +245,7 @@ class Controller:
         return ControlOutput(alloc.pressure_pa, alloc, x, dist, q_ddot, self.unreachable)
 
     def _pam_zero_force_pa(self, q_p: float, q_p_dot: float, dt_s: float) -> float:
-        """p₀ of eq. 3 with the tracked actuation mode (see the module docstring) [Pa].
+        """p₀ of eq. 3 with the tracked actuation mode [Pa] (docs/architecture.md, "Controller").
 
         On the first step (or after a jump) the mode is eq. 2's weight of the measured
         velocity, so p₀ is then exactly `PamModel.zero_force_pressure_pa(q_p, q̇_p)`.

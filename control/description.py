@@ -10,10 +10,12 @@ import itertools
 import math
 import tomllib
 from dataclasses import dataclass, fields
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
-DEFAULT_DESCRIPTION_PATH = Path(__file__).resolve().parent.parent / "urdf" / "sopra.toml"
+# Shipped as package data of the `urdf` data package (a file on disk in any pip install).
+DEFAULT_DESCRIPTION_PATH = Path(str(resources.files("urdf").joinpath("sopra.toml")))
 
 
 class DescriptionError(ValueError):
@@ -221,6 +223,8 @@ def _check_segment(s: SegmentDescription, where: str) -> None:
 
 def parse_description(data: dict[str, Any]) -> RobotDescription:
     """Validate a parsed TOML document and build the description."""
+    if isinstance(data, dict):  # [bridge.*] configures the bridges, which check it (hw/festo)
+        data = {k: v for k, v in data.items() if k != "bridge"}
     top = _build(RobotDescription, data, "")
     prismatic = PrismaticDescription(**_build(PrismaticDescription, top["prismatic"], "prismatic."))
     _check_prismatic(prismatic)

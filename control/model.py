@@ -2,11 +2,12 @@
 
     A(q)·p + Jᵀf = B(q)·q̈ + K·q + D·q̇ + c(q, q̇) + g(q) + e(q, q̇)
 
-q = [q_p, θx1, θy1, …] (DESIGN.md Conventions). Pinocchio evaluates the augmented rigid
-chain ξ = m(q) built from the generated URDF; the terms are pulled back to q-space:
-B = Jmᵀ B_ξ Jm, c = Jmᵀ(B_ξ J̇m q̇ + c_ξ), g = Jmᵀ g_ξ. e is the PAMs' own elastic force on
-the prismatic row, A_pam·p₀(q_p, q̇_p) (see `control.pam`); with it the PAM column of A acts
-on the PAM pressure itself and p_M = p_s(q, q̇) holds the nominal load still (paper eqs. 2–3).
+q = [q_p, θx1, θy1, …] (docs/architecture.md, "Conventions"). Pinocchio evaluates the
+augmented rigid chain ξ = m(q) built from the generated URDF; the terms are pulled back to
+q-space: B = Jmᵀ B_ξ Jm, c = Jmᵀ(B_ξ J̇m q̇ + c_ξ), g = Jmᵀ g_ξ. e is the PAMs' own elastic
+force on the prismatic row, A_pam·p₀(q_p, q̇_p) (see `control.pam`); with it the PAM column
+of A acts on the PAM pressure itself and p_M = p_s(q, q̇) holds the nominal load still
+(paper eqs. 2–3).
 """
 
 from __future__ import annotations

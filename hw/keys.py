@@ -1,4 +1,4 @@
-"""Zenoh key expressions of one robot's namespace `sopra/<robot>` (DESIGN.md, Wire)."""
+"""Zenoh key expressions of one robot's namespace `sopra/<robot>` (docs/architecture.md, "Wire")."""
 
 import re
 from dataclasses import dataclass

@@ -1,4 +1,4 @@
-"""Wire messages of DESIGN.md's Wire table: msgspec Structs, validating JSON codecs, a drop log.
+"""Wire messages (docs/architecture.md, "Wire"): msgspec Structs, validating codecs, a drop log.
 
 Every decoder is strict (no type coercion), tolerates unknown extra fields, and raises
 `MessageError` naming the offending field. Validators are also run before publishing, so
@@ -51,6 +51,9 @@ class ValveState(msgspec.Struct, frozen=True, kw_only=True):
     t_ns: int  # measurement time [ns], bridge's clock
     pressure_pa: list[float]
     fault: str | None = None  # e.g. watchdog vented; None when healthy
+    # Per channel, the regulator's raw diagnostic register (0..65535) where the valve
+    # terminal has one (the Festo bridge); not sent when unset.
+    diagnostic: list[int] | msgspec.UnsetType = msgspec.UNSET
 
 
 class MocapBody(msgspec.Struct, frozen=True, kw_only=True):
@@ -62,12 +65,15 @@ class MocapBody(msgspec.Struct, frozen=True, kw_only=True):
     valid: bool  # False when occluded; position_m and wxyz are then finite placeholders
 
 
-class MocapFrame(msgspec.Struct, frozen=True, kw_only=True):
-    """`mocap/frame`, mocap bridge → server: one capture."""
+class MocapFrame(msgspec.Struct, frozen=True, kw_only=True, omit_defaults=True):
+    """`mocap/frame`, mocap bridge → server: one capture. The optional `source_*` fields are
+    sent only when set (a real capture system's own stamps, beside the bridge's `t_ns`)."""
 
     seq: int
     t_ns: int  # capture time [ns], bridge's clock
     bodies: list[MocapBody]
+    source_frame: int | None = None  # the capture system's frame number (e.g. QTM's)
+    source_t_us: int | None = None  # the capture system's timestamp [µs], its own clock
 
 
 class TelemetryState(msgspec.Struct, frozen=True, kw_only=True):
@@ -162,6 +168,16 @@ def validate_valve_state(state: ValveState, n_channels: int) -> None:
     _check_int(t, "t_ns", state.t_ns)
     _check_floats(t, "pressure_pa", state.pressure_pa, n_channels)
     _check_type(t, "fault", state.fault, (str, type(None)))
+    if state.diagnostic is not msgspec.UNSET:
+        _check_type(t, "diagnostic", state.diagnostic, list)
+        if len(state.diagnostic) != n_channels:
+            raise MessageError(
+                t, "diagnostic", f"expected {n_channels} values, got {len(state.diagnostic)}"
+            )
+        for i, word in enumerate(state.diagnostic):
+            _check_int(t, f"diagnostic[{i}]", word)
+            if word > 0xFFFF:
+                raise MessageError(t, f"diagnostic[{i}]", f"must be in [0, 65535], got {word}")
 
 
 def validate_mocap_frame(frame: MocapFrame) -> None:
@@ -169,6 +185,9 @@ def validate_mocap_frame(frame: MocapFrame) -> None:
     t = "mocap/frame"
     _check_int(t, "seq", frame.seq)
     _check_int(t, "t_ns", frame.t_ns)
+    for name in ("source_frame", "source_t_us"):
+        if getattr(frame, name) is not None:
+            _check_int(t, name, getattr(frame, name))
     _check_type(t, "bodies", frame.bodies, list)
     seen: set[str] = set()
     for i, body in enumerate(frame.bodies):

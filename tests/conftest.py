@@ -1,3 +1,32 @@
 """Root of the tests. Its directory is on `sys.path` (pytest's default "prepend" import mode
 puts it there when it loads this file), so test modules and conftests anywhere below import
 the shared helpers as `sopra_test_support`."""
+
+from pathlib import Path
+
+import pytest
+
+_TESTS = Path(__file__).resolve().parent
+
+# Which tests start real processes (servers, bridges, a simulator) — the `system` marker — by
+# directory or module; `browser` and `slow` are marked on the tests themselves.
+_SYSTEM = [
+    "system",
+    "hw/sim/test_bridge_process.py",
+    "hw/festo",
+    "hw/qualisys",
+    "webapp/api",
+    "webapp/viewer/test_viewer_live.py",
+    "webapp/viewer/test_viewer_access.py",
+    "webapp/core/test_lifetime.py",
+    "webapp/test_monitor.py",
+    "webapp/experiments/test_tasks_experiment.py",
+    "webapp/experiments/test_report_experiment.py",
+]
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        where = item.path.relative_to(_TESTS).as_posix()
+        if any(where == p or where.startswith(p + "/") for p in _SYSTEM):
+            item.add_marker(pytest.mark.system)

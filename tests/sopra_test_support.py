@@ -22,8 +22,8 @@ import uvicorn
 
 from control.description import load_description
 from webapp.api.app import close_streams, create_app
-from webapp.runtime import Runtime, ServeSettings
-from webapp.tasks import TaskRunner
+from webapp.core.runtime import Runtime, ServeSettings
+from webapp.core.task_runner import TaskRunner
 
 REPO = Path(__file__).resolve().parents[1]
 BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]

@@ -2,7 +2,7 @@
 loop and the task runner (`Runtime`), uvicorn with the REST API and the landing page; viser
 runs its own thread. By default `sopra bridge sim` runs as a child process, so the served path
 always crosses the same wire as real hardware. Under `--data-dir`: the recordings (MCAP,
-`webapp.recording`) and the task store (SQLite, `webapp.task_store`).
+`webapp.core.recording`) and the task store (SQLite, `webapp.core.task_store`).
 
 SIGINT / SIGTERM: uvicorn stops accepting, the running task is interrupted (the arm holds),
 the viewer and the child stop, the Zenoh session closes; ports are free afterwards.
@@ -25,10 +25,10 @@ import uvicorn
 
 from control.description import RobotDescription
 from hw.session import SessionError
-from webapp.access import is_loopback
-from webapp.runtime import Runtime, ServeSettings
-from webapp.task_store import TaskStore
-from webapp.tasks import TaskRunner
+from webapp.core.access import is_loopback
+from webapp.core.runtime import Runtime, ServeSettings
+from webapp.core.task_runner import TaskRunner
+from webapp.core.task_store import TaskStore
 
 CHILD_STOP_S = 3.0
 
@@ -43,7 +43,7 @@ class _Server(uvicorn.Server):
 
 def start_sim_bridge(settings: ServeSettings) -> subprocess.Popen[bytes]:
     """`sopra bridge sim` connected to the server's first listen endpoint; it ends
-    when this process ends, even by kill -9 (`webapp.lifetime`). Linux signals the child when
+    when this process ends, even by kill -9 (`webapp.core.lifetime`). Linux signals the child when
     the *thread* that started it ends: call this from the thread that serves to the end."""
     listen = settings.zenoh_listen[0] if settings.zenoh_listen else None
     if listen is None:

@@ -28,12 +28,12 @@ from control.description import RobotDescription
 from hw.keys import Keys
 from hw.link import BridgeLink
 from hw.messages import ValveCommand, ValveState
+from hw.scene import Scene
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
 from hw.sim.faults import MocapFaults, SimFault, decode_sim_fault
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
-from hw.sim.scene import Scene
 
 _log = logging.getLogger(__name__)
 MAX_CATCH_UP_S = 0.05

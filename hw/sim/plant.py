@@ -21,8 +21,8 @@ from numpy.typing import NDArray
 from control.description import RobotDescription
 from control.linalg import solve
 from control.model import Robot
+from hw.scene import Scene, default_scene
 from hw.sim.config import MEASURED_CHAMBER_MATRIX, PlantConfig, plant_description
-from hw.sim.scene import Scene, default_scene
 
 Array = NDArray[np.float64]
 

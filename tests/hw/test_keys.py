@@ -8,7 +8,7 @@ from hw.keys import Keys, validate_robot_id
 
 
 def test_default_robot_keys_match_design() -> None:
-    """The default robot arm0 uses DESIGN.md's exact key expressions."""
+    """The default robot arm0 uses the exact key expressions of docs/architecture.md, "Wire"."""
     k = Keys()
     assert k.robot == "arm0"
     assert k.prefix == "sopra/arm0"

@@ -99,7 +99,7 @@ def test_round_trip_every_message() -> None:
 
 
 def test_wire_field_names_are_exact() -> None:
-    """The JSON objects carry exactly DESIGN.md's field names."""
+    """The JSON objects carry exactly the field names of docs/architecture.md, "Wire"."""
     cmd = ValveCommand(seq=1, t_ns=2, pressure_pa=[0.0] * N, gripper_closed=False)
     assert list(json.loads(encode(cmd))) == ["seq", "t_ns", "pressure_pa", "gripper_closed"]
     state = json.loads(encode(ValveState(seq=1, t_ns=2, pressure_pa=[0.0] * N)))

@@ -1,5 +1,5 @@
-"""Fault injection against the served system (issue 7, item 5): each fault, its asserted
-reaction and the time bound it meets. Reaction times are printed (`pytest -s`).
+"""Fault injection against the served system: each fault, its asserted reaction and the
+time bound it meets. Reaction times are printed (`pytest -s`).
 
 Mocap faults and the killed bridge run against an in-process `Runtime` + `TaskRunner` (as
 `sopra serve` composes them, without the web parts) and a `sopra bridge sim
@@ -36,8 +36,8 @@ from hw.keys import Keys
 from hw.messages import ValveState, decode_valve_state
 from hw.session import ZenohSettings, open_session
 from hw.sim.bridge import WATCHDOG_FAULT
-from webapp.runtime import VALVES_LOST, ServeSettings
-from webapp.tasks import TaskStatus
+from webapp.core.runtime import VALVES_LOST, ServeSettings
+from webapp.core.task_runner import TaskStatus
 
 ROBOT = f"faults{os.getpid()}"
 KEYS = Keys(ROBOT)

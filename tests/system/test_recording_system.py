@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from webapp.recording import read_recording, recording_files
+from webapp.core.recording import read_recording, recording_files
 
 ROOT = Path(__file__).resolve().parents[2]
 CLIENT = {"X-Sopra-Client": "systest"}

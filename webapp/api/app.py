@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from importlib import metadata
+from importlib import metadata, resources
 from pathlib import Path
 
 from fastapi import APIRouter, FastAPI, HTTPException
@@ -36,10 +36,10 @@ from webapp.api import (
 from webapp.api.deps import CLIENT_HEADER
 from webapp.api.recording import RecordRequests
 from webapp.api.workspace_cache import WorkspaceCache
-from webapp.runtime import Runtime
-from webapp.tasks import TaskRunner
+from webapp.core.runtime import Runtime
+from webapp.core.task_runner import TaskRunner
 
-STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+STATIC_DIR = Path(str(resources.files("static")))  # the landing page, shipped as package data
 """The repository's `static/` (landing page, meshes)."""
 MAX_BODY_BYTES = 64 * 1024
 """Largest request body accepted; every request here is a few hundred bytes."""

@@ -13,12 +13,12 @@ from typing import Annotated
 from fastapi import Depends, Header, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from webapp.access import token_matches
 from webapp.api.workspace_cache import WorkspaceCache
-from webapp.control_loop import ControlLoop
-from webapp.lease import LeaseHeldError
-from webapp.runtime import Runtime
-from webapp.tasks import Task, TaskRunner, TaskStatus
+from webapp.core.access import token_matches
+from webapp.core.control_loop import ControlLoop
+from webapp.core.lease import LeaseHeldError
+from webapp.core.runtime import Runtime
+from webapp.core.task_runner import Task, TaskRunner, TaskStatus
 
 
 async def get_runtime(request: Request) -> Runtime:
@@ -51,7 +51,7 @@ ControlDep = Annotated[ControlLoop, Depends(get_control)]
 
 _bearer = HTTPBearer(auto_error=False, description="the token `sopra serve --token` was given")
 CLIENT_HEADER = "X-Sopra-Client"
-"""Header naming a REST client for the control lease (`webapp.lease`)."""
+"""Header naming a REST client for the control lease (`webapp.core.lease`)."""
 
 
 async def require_token(

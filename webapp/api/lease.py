@@ -1,4 +1,4 @@
-"""`/api/lease`: the control lease, one commanding client at a time (`webapp.lease`).
+"""`/api/lease`: the control lease, one commanding client at a time (`webapp.core.lease`).
 
 `POST` takes or renews it (the heartbeat: repeat it well within `lease_s`), `DELETE` gives
 it back, `GET` says who holds it. Commands from a client that does not hold it while
@@ -14,7 +14,7 @@ from fastapi import APIRouter, HTTPException, status
 
 from webapp.api.deps import ClientDep, RuntimeDep, TokenDep, lease_conflict
 from webapp.api.schemas import UNAUTHORIZED, ErrorPublic, LeaseAcquire, LeasePublic
-from webapp.lease import ControlLease, LeaseHeldError
+from webapp.core.lease import ControlLease, LeaseHeldError
 
 router = APIRouter(prefix="/lease", tags=["lease"])
 _HELD = {409: {"model": ErrorPublic, "description": "another client holds the lease"}}

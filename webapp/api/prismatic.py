@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends
 
 from webapp.api.deps import ControlDep, OperatorDep, RuntimeDep, require_arm_free
 from webapp.api.schemas import ARM_BUSY, INVALID, UNAUTHORIZED, PrismaticPublic, PrismaticUpdate
-from webapp.control_loop import ControlLoop
+from webapp.core.control_loop import ControlLoop
 
 router = APIRouter(tags=["prismatic"])
 

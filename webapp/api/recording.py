@@ -3,7 +3,7 @@ records each mutating request (method, path, status, client, duration) on `api/r
 
 The client label is `rest <X-Sopra-Client>` (or `rest anonymous@<address>:<port>`), and an
 optional `X-Client-Seq` header (the client's own command counter) travels with it; both are
-set as context variables (`webapp.recording.as_client`), so the commands the runtime records
+set as context variables (`webapp.core.recording.as_client`), so the commands the runtime records
 while handling the request carry them.
 """
 
@@ -15,7 +15,7 @@ from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from webapp.api.deps import CLIENT_HEADER
-from webapp.recording import Recorder, RequestRecord, as_client
+from webapp.core.recording import Recorder, RequestRecord, as_client
 
 CLIENT_SEQ_HEADER = "X-Client-Seq"
 MUTATING = {"POST", "PUT", "PATCH", "DELETE"}

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, Request, Response
 
 from webapp.api.deps import ControlDep, RuntimeDep
 from webapp.api.schemas import StatePublic
-from webapp.control_loop import ControlLoop
+from webapp.core.control_loop import ControlLoop
 
 router = APIRouter(tags=["state"])
 LOOP_SUMMARY_TTL_S = 0.5

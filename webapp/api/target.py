@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, HTTPException, status
 
 from webapp.api.deps import ControlDep, OperatorDep, RuntimeDep, require_arm_free, require_armed
 from webapp.api.schemas import INVALID, UNAUTHORIZED, ErrorPublic, TargetPublic, TargetUpdate
-from webapp.runtime import UnreachableTargetError
+from webapp.core.runtime import UnreachableTargetError
 
 router = APIRouter(tags=["target"])
 

@@ -25,7 +25,7 @@ from webapp.api.schemas import (
     TaskPublic,
     TaskStatusName,
 )
-from webapp.tasks import FINAL, Task, TaskRunner
+from webapp.core.task_runner import FINAL, Task, TaskRunner
 
 router = APIRouter(prefix="/tasks", tags=["tasks"])
 CANCEL_WAIT_S = 2.0

@@ -21,7 +21,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from hw.messages import TelemetryState
 from webapp.api.deps import RuntimeDep
 from webapp.api.schemas import INVALID, EventListPublic, EventPublic
-from webapp.runtime import Runtime
+from webapp.core.runtime import Runtime
 
 router = APIRouter(prefix="/telemetry", tags=["telemetry"])
 HEARTBEAT_S = 2.0

@@ -17,7 +17,7 @@ from webapp.api.workspace_cache import (
     WorkspaceResult,
     WorkspaceUnavailableError,
 )
-from webapp.runtime import Runtime
+from webapp.core.runtime import Runtime
 
 router = APIRouter(prefix="/workspace", tags=["workspace"])
 RETRY_AFTER_S = 3

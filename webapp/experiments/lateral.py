@@ -37,9 +37,10 @@ from control.description import RobotDescription
 from control.model import Robot
 from control.reach import solve_reach
 from control.trajectories import InclinedCircle
+from hw.scene import Scene
 from hw.sim.config import PlantConfig, plant_description
-from hw.sim.scene import Scene
-from webapp.lockstep import Lockstep
+from webapp.experiments.lockstep import Lockstep
+from webapp.experiments.plant_summary import plant_lines
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]
@@ -226,7 +227,6 @@ def run_lateral(
 
 def format_report(result: dict[str, Any]) -> str:
     """Human-readable table of a lateral result."""
-    from webapp.experiments.report import plant_lines
 
     lines = [
         f"Lateral stiffness (SIMULATION, {result['mode']})",

@@ -29,11 +29,11 @@ from numpy.typing import NDArray
 
 from control.description import RobotDescription
 from hw.keys import Keys
+from hw.scene import Scene, default_scene
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
-from hw.sim.scene import Scene, default_scene
-from webapp.runtime import Runtime, ServeSettings
-from webapp.tasks import FINAL, Task, TaskRunner
+from webapp.core.runtime import Runtime, ServeSettings
+from webapp.core.task_runner import FINAL, Task, TaskRunner
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from control.description import RobotDescription
+from hw.scene import Scene
 from hw.sim.config import PlantConfig
 from hw.sim.plant import SimPlant
-from hw.sim.scene import Scene
 
 CONTRACTED_M = 0.001
 HOLD_S = 3.0
@@ -70,3 +70,22 @@ def max_payload(
         "criterion": f"stage within {CONTRACTED_M * 1e3:.0f} mm of the top after {HOLD_S:g} s",
         "plant": dataclasses.asdict(cfg),
     }
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """The payload figure for a person, beside the paper's, with the plant's mismatch."""
+    lines: list[str] = []
+    out = lines.append
+    p = result["plant"]
+    out(
+        f"Payload (SIMULATION; plant masses ×{p['mass_scale']:.2f}, PAM curves "
+        f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa)"
+    )
+    limit_bar = result["pam_pressure_limit_pa"] / 1e5
+    out(
+        f"largest payload that still fully contracts the prismatic joint at {limit_bar:.1f} "
+        f"bar: {result['max_payload_kg'] * 1e3:.0f} g (±{result['resolution_kg'] * 1e3:.0f} g;"
+        " paper 200 g, SoPrA alone 75 g)"
+    )
+    out(f"criterion: {result['criterion']}")
+    return "\n".join(lines)

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from control.trajectories import Trajectory
-from webapp.lockstep import Log
+from webapp.experiments.lockstep import Log
 
 
 def plot_tracking(trajectory: Trajectory, log: Log, path: Path, locked: bool = False) -> None:

@@ -19,25 +19,17 @@ from typing import Any
 
 from control.description import RobotDescription
 from hw.sim.config import PlantConfig
+from webapp.experiments.lateral import CASES, run_lateral
+from webapp.experiments.payload import max_payload
+from webapp.experiments.plant_summary import plant_lines
+from webapp.experiments.tasks import run_tasks
+from webapp.experiments.tracking import run_tracking
 
 Progress = Callable[[str], None]
 PAPER_WORKSPACE_INCREASE_PCT = 116.0
 PAPER_TASK_SUCCESSES = "10/10"
 WORKSPACE_SAMPLES = 1_000_000
 WORKSPACE_SAMPLES_QUICK = 5000
-
-
-def plant_lines(p: dict[str, Any]) -> list[str]:
-    """The simulated plant's mismatch and noise, as experiment reports state them."""
-    return [
-        f"plant mismatch: masses ×{p['mass_scale']:.2f}, stiffness ×{p['stiffness_scale']:.2f}, "
-        f"damping ×{p['damping_scale']:.2f}, measured chamber matrix "
-        f"{'yes' if p['measured_chamber_matrix'] else 'no'}, PAM curves "
-        f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa, piston friction {p['piston_friction_n']:g} N",
-        f"mocap noise: {p['mocap_position_noise_m'] * 1e3:.1f} mm, "
-        f"{p['mocap_rotation_noise_rad'] * 1e3:.1f} mrad; latency {p['mocap_latency_s'] * 1e3:.0f} "
-        f"ms; valves τ {p['valve_time_constant_s'] * 1e3:.0f} ms",
-    ]
 
 
 def _workspace(
@@ -68,10 +60,6 @@ def run_all(
     config_path: str | None = None,
 ) -> dict[str, Any]:
     """Every experiment; writes `out_dir/report.md` and `results.json`; returns the results."""
-    from webapp.experiments.lateral import run_lateral
-    from webapp.experiments.payload import max_payload
-    from webapp.experiments.tasks import run_tasks
-    from webapp.experiments.tracking import run_tracking
 
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = runs if runs is not None else (1 if quick else 10)
@@ -245,7 +233,6 @@ def _section_tasks(r: dict[str, Any]) -> list[str]:
 
 
 def _section_lateral(r: dict[str, Any]) -> list[str]:
-    from webapp.experiments.lateral import CASES
 
     lines = [f"## Lateral stiffness ({r.get('mode', '')})", ""]
     if "error" in r:

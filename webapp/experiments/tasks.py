@@ -34,9 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.description import RobotDescription
+from hw.scene import Scene, default_scene
 from hw.sim.config import PlantConfig
-from hw.sim.scene import Scene, default_scene
 from webapp.experiments.live_cell import OBJECT, LiveCell
+from webapp.experiments.plant_summary import plant_lines
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]
@@ -255,7 +256,6 @@ def run_tasks(
 
 def format_report(result: dict[str, Any]) -> str:
     """Human-readable table of a tasks result."""
-    from webapp.experiments.report import plant_lines
 
     lines = [
         f"Pick tasks (SIMULATION, {result['mode']})",

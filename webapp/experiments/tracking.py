@@ -35,8 +35,8 @@ from hw.keys import Keys
 from hw.link import Link
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
-from webapp.control_loop import ControlLoop
-from webapp.lockstep import Lockstep, Log
+from webapp.core.control_loop import ControlLoop
+from webapp.experiments.lockstep import Lockstep, Log
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]

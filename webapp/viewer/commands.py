@@ -21,8 +21,8 @@ import numpy as np
 import viser
 from numpy.typing import NDArray
 
-from webapp.recording import as_client
-from webapp.runtime import Runtime
+from webapp.core.recording import as_client
+from webapp.core.runtime import Runtime
 from webapp.viewer.viewer_access import lease_client
 
 log = logging.getLogger(__name__)

@@ -14,14 +14,14 @@ import numpy as np
 import trimesh
 import viser
 
-from webapp.runtime import SceneObjectInfo
+from webapp.core.runtime import SceneObjectInfo
 
 DEADBAND_M = 2e-3
 COLOURS = {"table": (175, 155, 125), "object": (230, 110, 30), "container": (90, 90, 190)}
 
 
 class ObjectsView:
-    """One node per catalog object (`catalog`: name → hw.sim.scene.SceneObject-like)."""
+    """One node per catalog object (`catalog`: name → hw.scene.SceneObject-like)."""
 
     def __init__(self, server: viser.ViserServer, catalog: dict[str, Any]) -> None:
         self._nodes: dict[str, tuple[viser.SceneNodeHandle, float]] = {}

@@ -1,6 +1,6 @@
 """What the viewer's pick-and-place button asks for: pick the object where mocap sees it now
 and put it into the nearest tape roll; if it already stands in a roll, put it back on the
-table 8 cm to the side. Only places whose waypoints (as `webapp.tasks` builds them:
+table 8 cm to the side. Only places whose waypoints (as `webapp.core.task_runner` builds them:
 grasp/release points and the approach points 4 cm above) are reachable are proposed.
 """
 
@@ -16,12 +16,12 @@ from numpy.typing import NDArray
 
 from control.model import Robot
 from control.reach import solve_reach
-from webapp.runtime import SceneObjectInfo
+from webapp.core.runtime import SceneObjectInfo
 
 Array = NDArray[np.float64]
 SIDE_STEP_M = 0.08
 APPROACH_M = 0.04
-"""As `webapp.tasks.APPROACH_M` (the task checks its own waypoints again)."""
+"""As `webapp.core.task_runner.APPROACH_M` (the task checks its own waypoints again)."""
 RELEASE_CLEARANCE_M = 0.005
 
 

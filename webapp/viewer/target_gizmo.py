@@ -28,7 +28,7 @@ import viser
 from numpy.typing import NDArray
 
 from hw.messages import TelemetryState
-from webapp.runtime import UnreachableTargetError
+from webapp.core.runtime import UnreachableTargetError
 from webapp.viewer.commands import Commands, recorded_as
 
 Array = NDArray[np.float64]

@@ -26,7 +26,7 @@ import viser._messages as viser_messages
 
 from control.model import Robot
 from hw.messages import TelemetryState
-from webapp.runtime import Runtime, Snapshot
+from webapp.core.runtime import Runtime, Snapshot
 from webapp.viewer.arm_view import ArmView
 from webapp.viewer.commands import Commands, recorded_as
 from webapp.viewer.objects_view import ObjectsView

@@ -20,9 +20,9 @@ import threading
 
 import viser
 
-from webapp.access import token_matches
-from webapp.lease import LeaseHeldError, describe
-from webapp.runtime import Runtime
+from webapp.core.access import token_matches
+from webapp.core.lease import LeaseHeldError, describe
+from webapp.core.runtime import Runtime
 
 CLIENT_PREFIX = "viewer-"
 

@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from control import load_robot
 from control.description import RobotDescription
 from control.model import Robot
+from hw.scene import GRASP_RADIUS_M, Scene, default_scene
 from hw.sim.config import PlantConfig
 from hw.sim.plant import SimPlant
-from hw.sim.scene import GRASP_RADIUS_M, Scene, default_scene
 
 NQ, NC = 5, 8
 PISTON, PAM = 6, 7

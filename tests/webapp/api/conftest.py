@@ -9,7 +9,7 @@ import httpx
 import pytest
 from sopra_api_harness import LiveServer, wait_for
 
-from webapp.tasks import FINAL
+from webapp.core.task_runner import FINAL
 
 
 @pytest.fixture(scope="session")

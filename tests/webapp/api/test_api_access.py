@@ -18,10 +18,10 @@ from sopra_api_harness import LiveServer, near_tip, rearm, wait_for
 import webapp.serve
 from control.description import load_description
 from webapp import cli
-from webapp.access import is_loopback, operator_token
-from webapp.runtime import ServeSettings
+from webapp.core.access import is_loopback, operator_token
+from webapp.core.runtime import ServeSettings
+from webapp.core.task_runner import FINAL
 from webapp.serve import ServeError, serve
-from webapp.tasks import FINAL
 
 TOKEN = "s3cret-operator-token"
 OK = {"Authorization": f"Bearer {TOKEN}"}

@@ -35,6 +35,7 @@ def test_report_names_missing_and_failed_experiments(tmp_path: Path) -> None:
     assert "masses ×1.10" in text
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(170)
 def test_all_quick_writes_the_report(tmp_path: Path) -> None:
     """`all --quick --json`: exit 0, one JSON document on stdout, report.md with the paper's

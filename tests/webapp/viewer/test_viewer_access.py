@@ -19,7 +19,7 @@ import viser._messages as vm
 from viewer_live_system import LiveSystem, click_reset_until_rearmed, port, target
 from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
-from webapp.recording import read_recording, recording_files
+from webapp.core.recording import read_recording, recording_files
 
 pytestmark = pytest.mark.timeout(60)
 REPO = Path(__file__).resolve().parents[3]

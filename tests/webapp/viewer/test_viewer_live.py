@@ -23,7 +23,7 @@ from viewer_live_system import (
 )
 from viser_ws_client import BrowserClient, is_gui_value, is_position
 
-from webapp.tasks import FINAL
+from webapp.core.task_runner import FINAL
 from webapp.viewer.arm_view import SEGMENTS_NAME
 from webapp.viewer.pick_plan import SIDE_STEP_M
 from webapp.viewer.viewer import LOOK_AT_M, Viewer

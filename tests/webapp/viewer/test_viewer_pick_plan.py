@@ -7,8 +7,8 @@ import pytest
 
 from control.description import load_description
 from control.model import Robot
-from hw.sim.scene import default_scene
-from webapp.runtime import SceneObjectInfo
+from hw.scene import default_scene
+from webapp.core.runtime import SceneObjectInfo
 from webapp.viewer.pick_plan import SIDE_STEP_M, ReachChecker, plan_pick_place
 
 SCENE = default_scene()

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from control.description import load_description
-from webapp.runtime import Runtime, ServeSettings
-from webapp.tasks import TaskRunner
+from webapp.core.runtime import Runtime, ServeSettings
+from webapp.core.task_runner import TaskRunner
 from webapp.viewer.viewer import Viewer
 
 REPO = Path(__file__).resolve().parents[3]

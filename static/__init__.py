@@ -1,0 +1,1 @@
+"""The landing page the API serves at / (shipped as package data)."""

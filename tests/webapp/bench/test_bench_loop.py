@@ -1,0 +1,41 @@
+"""The loop bench's machine floor: the bare ticking process and the coincidence count."""
+
+from __future__ import annotations
+
+import pytest
+
+from webapp.bench.loop import bare_ticks, covered_fraction, misses_beside
+
+
+def test_misses_beside_counts_ticks_of_events_near_a_floor_miss() -> None:
+    ms = 1_000_000
+    events = [(100 * ms, 3), (200 * ms, 1), (305 * ms, 2)]
+    floor = [98 * ms, 312 * ms, 500 * ms]
+    # 100 ms is 2 ms from a floor miss, 305 ms is 7 ms from one, 200 ms is far from all.
+    assert misses_beside(events, floor, 10 * ms) == 3 + 2
+    assert misses_beside(events, floor, 5 * ms) == 3
+    assert misses_beside(events, [], 10 * ms) == 0
+    assert misses_beside([], floor, 10 * ms) == 0
+
+
+def test_bare_ticks_ticks_at_the_rate_and_reports_its_misses() -> None:
+    calls: list[str] = []
+    result = bare_ticks(200.0, 0.5, realtime=False, ready=lambda: calls.append("ready"))
+    assert calls == ["ready"]
+    # 0.5 s at 200 Hz = 100 ticks; a late last wake-up may add the ticks it skipped.
+    assert 100 <= result["steps"] <= 100 + result["misses"]
+    events = result["miss_events"]
+    assert sum(ticks for _, ticks in events) == result["misses"] <= result["steps"]
+    assert all(ticks >= 1 for _, ticks in events)
+    assert result["scheduling"].startswith("SCHED_OTHER")
+    assert result["worst_lateness_us"] >= 0.0
+
+
+def test_covered_fraction_merges_overlapping_windows() -> None:
+    ms = 1_000_000
+    # Windows ±10 ms around 100, 105 (overlapping: 90–115) and 500 ms (490–510) of 1 s.
+    assert covered_fraction([105 * ms, 100 * ms, 500 * ms], 10 * ms, 1000 * ms) == (
+        pytest.approx((25 + 20) / 1000)
+    )
+    assert covered_fraction([], 10 * ms, 1000 * ms) == 0.0
+    assert covered_fraction([t * ms for t in range(0, 1000, 5)], 10 * ms, 1000 * ms) == 1.0

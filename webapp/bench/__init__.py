@@ -1,0 +1,1 @@
+"""`sopra bench`: speed figures measured on this machine, each beside a baseline of the same run."""

@@ -1,0 +1,248 @@
+"""Control step and control loop figures for `sopra bench`.
+
+`control_step_us`: estimator update + model + controller + allocation for one frame, in
+process. `loop`: the real `ControlLoop` on asyncio against a `sopra bridge sim` process over
+Zenoh, holding the tip, for a given time and rate; misses and timing as the loop counts them.
+Beside it, in the same minute, the machine's own floor: a bare process that only sleeps to
+the same ticks at the same priority and counts misses by the same rule (`bare_ticks`). On
+these VMs even a lone SCHED_FIFO sleeper sometimes wakes 2–15 ms late.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import multiprocessing as mp
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from control.controller import Controller, Reference
+from control.estimator import Estimator
+from control.model import Robot
+from hw.frames import frame_bodies
+from hw.keys import Keys
+from hw.link import Link
+from hw.session import ZenohSettings
+from hw.sim.config import PlantConfig
+from hw.sim.mocap import MocapSynth
+from hw.sim.plant import SimPlant
+from webapp.bench.zenoh_roundtrip import _free_port
+from webapp.core.control_loop import ControlLoop, LoopStats, next_tick_after
+from webapp.core.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
+
+FLOOR_START_S = 30.0
+"""The bare ticking process must start (and, after its run, report) within this [s]."""
+COINCIDENCE_NS = 10_000_000
+"""A loop miss this close to a miss of the bare ticking process counts as the machine's [ns]."""
+
+
+def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
+    """Per-step time of estimate + model + control + allocation [µs], on plant frames."""
+    plant = SimPlant(robot.description, PlantConfig())
+    mocap = MocapSynth(plant, plant.config, np.random.default_rng(0))
+    frames = []
+    p = np.zeros(robot.n_channels)
+    p[0], p[-1] = 20000.0, 150000.0
+    plant.command(p, False)
+    for k in range(steps):
+        plant.step(5)
+        mocap.capture(k * 5_000_000 + 1)
+        frames.extend(mocap.due(k * 5_000_000 + 10_000_000))
+    estimator = Estimator(robot.description)
+    controller = Controller(robot)
+    ref = Reference.hold(np.array([0.0, 0.0, -0.31]))
+    samples = []
+    clock = time.perf_counter
+    for frame in frames:
+        t0 = clock()
+        est = estimator.update(frame.seq, frame.t_ns, frame_bodies(frame))
+        if est is not None:
+            controller.step(est.q, est.q_dot, ref, 0.005, p_world_tip=est.p_world_tip)
+        samples.append(clock() - t0)
+    arr = np.array(samples[100:]) * 1e6
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+def bare_ticks(
+    rate_hz: float, seconds: float, realtime: bool, ready: Callable[[], None] = lambda: None
+) -> dict[str, Any]:
+    """Sleep to each tick of `rate_hz` for `seconds`, doing nothing else; misses counted as
+    `ControlLoop` counts them (woke after the next tick was due, skipped ticks included).
+    `ready()` is called just before the first tick. `miss_events`: (wake-up time [ns,
+    monotonic], ticks missed there) of each late wake-up."""
+    scheduling = raise_thread_priority()[0] if realtime else NOT_ASKED
+    ready()
+    period = round(1e9 / rate_hz)
+    clock = time.monotonic_ns
+    next_tick = clock() + period
+    end_ns = next_tick + round(seconds * 1e9)
+    stats = LoopStats()
+    worst_ns = 0
+    while next_tick < end_ns:
+        remaining = next_tick - clock()
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        woke = clock()
+        worst_ns = max(worst_ns, woke - next_tick)
+        next_tick, missed = next_tick_after(next_tick, woke, period)  # the loop's own rule
+        stats.count(woke, missed)
+    steps, misses = stats.steps, stats.misses
+    return {
+        "scheduling": scheduling,
+        "steps": steps,
+        "misses": misses,
+        "deadline_miss_fraction": misses / steps if steps else 0.0,
+        "worst_lateness_us": worst_ns / 1e3,
+        "miss_events": list(stats.miss_events),
+    }
+
+
+def misses_beside(events: list[tuple[int, int]], floor_ns: list[int], window_ns: int) -> int:
+    """Ticks missed in `events` (time, ticks) within `window_ns` of a miss in `floor_ns`."""
+    floor = sorted(floor_ns)
+    total = 0
+    for at_ns, ticks in events:
+        i = bisect.bisect_left(floor, at_ns - window_ns)
+        if i < len(floor) and floor[i] <= at_ns + window_ns:
+            total += ticks
+    return total
+
+
+def _bare_ticks_child(rate_hz: float, seconds: float, realtime: bool, out: Any) -> None:
+    out.send(bare_ticks(rate_hz, seconds, realtime, ready=lambda: out.send("ready")))
+
+
+class FloorProcess:
+    """`bare_ticks` in its own (spawned) process: `await start()` returns once it ticks,
+    `await result()` when its `seconds` are over; `close()` always (kills a stuck one)."""
+
+    def __init__(self, rate_hz: float, seconds: float, realtime: bool) -> None:
+        self.seconds = seconds
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_bare_ticks_child, args=(rate_hz, seconds, realtime, child))
+        self._proc.start()
+        child.close()  # the child's end lives in the child: its death is EOF here
+
+    async def start(self) -> None:
+        await self._receive(FLOOR_START_S)  # "ready"
+
+    async def result(self) -> dict[str, Any]:
+        result: dict[str, Any] = await self._receive(self.seconds + FLOOR_START_S)
+        return result
+
+    async def _receive(self, timeout_s: float) -> Any:
+        def get() -> Any:
+            if not self._conn.poll(timeout_s):
+                raise RuntimeError(f"the bare ticking process sent nothing in {timeout_s:g} s")
+            try:
+                return self._conn.recv()
+            except EOFError:
+                raise RuntimeError("the bare ticking process died") from None
+
+        return await asyncio.to_thread(get)
+
+    def close(self) -> None:
+        self._proc.join(5.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+        self._conn.close()
+
+
+def floor_misses(events: list[tuple[int, int]], start_ns: int, end_ns: int) -> int:
+    """Ticks missed by the floor process between two monotonic times [ns]."""
+    return sum(ticks for at_ns, ticks in events if start_ns <= at_ns <= end_ns)
+
+
+def covered_fraction(floor_ns: list[int], window_ns: int, span_ns: int) -> float:
+    """Share of a run of `span_ns` within `window_ns` of some time in `floor_ns`: how many
+    of the loop's misses `misses_beside` would count if they fell at random times."""
+    covered, end = 0, None
+    for t in sorted(floor_ns):
+        lo, hi = t - window_ns, t + window_ns
+        if end is not None and lo < end:
+            lo = end  # overlaps the previous window: count only the new part
+        covered += max(0, hi - lo)
+        end = hi if end is None else max(end, hi)
+    return min(1.0, covered / span_ns) if span_ns > 0 else 0.0
+
+
+async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool) -> dict[str, Any]:
+    loop = asyncio.get_running_loop()
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    keys = Keys("benchloop")
+    link = Link(ZenohSettings(listen=(endpoint,)), keys, robot.n_channels, loop)
+    with spawning_at(enabled=realtime) as link_scheduling:  # as `sopra serve` opens it
+        link.start()
+    bridge = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "webapp.cli",
+            "bridge",
+            "sim",
+            "--robot",
+            keys.robot,
+            "--zenoh-connect",
+            endpoint,
+        ],
+        stderr=subprocess.DEVNULL,
+    )
+    floor: FloorProcess | None = None
+    try:
+        control = ControlLoop(
+            Controller(robot),
+            Estimator(robot.description),
+            link,
+            rate_hz=rate_hz,
+            realtime=realtime,
+        )
+        task = asyncio.create_task(control.run())
+        deadline = time.monotonic() + 20
+        while control.estimator.estimate is None:
+            if time.monotonic() > deadline or bridge.poll() is not None:
+                raise RuntimeError("the simulated bridge sent no mocap frames")
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(0.5)
+        floor = FloorProcess(rate_hz, seconds, realtime)
+        await floor.start()
+        control.stats.link_scheduling = link_scheduling
+        control.stats.reset()  # measure from here: connected and holding
+        await asyncio.sleep(seconds)
+        control.stop()
+        await task
+        summary = control.stats.summary()
+        events = list(control.stats.miss_events)
+        bare = await floor.result()
+        # A stall of the machine delays both processes' wake-ups by the same amount, so their
+        # misses land within a few ms of each other; the rest is the loop's own.
+        floor_ns = [at_ns for at_ns, _ in bare.pop("miss_events")]
+        shared = misses_beside(events, floor_ns, COINCIDENCE_NS)
+        summary["misses_with_floor"] = shared
+        chance = covered_fraction(floor_ns, COINCIDENCE_NS, round(seconds * 1e9))
+        summary["misses_with_floor_by_chance"] = summary["misses"] * chance
+        summary["own_miss_fraction"] = (summary["misses"] - shared) / max(summary["steps"], 1)
+    finally:
+        if floor is not None:
+            floor.close()
+        bridge.terminate()
+        try:
+            bridge.wait(5)
+        except subprocess.TimeoutExpired:
+            bridge.kill()
+        link.close()
+    return {"rate_hz": rate_hz, "seconds": seconds, **summary, "bare_ticks": bare}
+
+
+def bench_loop(
+    robot: Robot, rate_hz: float, seconds: float, realtime: bool = True
+) -> dict[str, Any]:
+    """Run the served control loop for `seconds` at `rate_hz` and return its statistics
+    (`realtime`: the loop's thread asks for SCHED_FIFO, as in `sopra serve`)."""
+    return asyncio.run(_run_loop(robot, rate_hz, seconds, realtime))

@@ -1,0 +1,202 @@
+"""`sopra bench`: figures for the model's speed, measured here and now (not a test)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from control import Robot
+
+
+def _percentiles_us(samples_s: list[float]) -> dict[str, float]:
+    arr = np.asarray(samples_s) * 1e6
+    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+
+
+def random_configurations(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Configurations (n, nq) over the stroke and bends up to 1 rad per axis."""
+    Q = rng.uniform(-1.0, 1.0, size=(n, robot.nq))
+    Q[:, 0] = rng.uniform(0.0, robot.description.prismatic.stroke_m, size=n)
+    return Q
+
+
+def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[str, float]:
+    """Per-call time of `robot.update` (all model terms for one (q, q̇)) [µs]."""
+    rng = np.random.default_rng(seed)
+    Q = random_configurations(robot, calls, rng)
+    Qd = rng.normal(0.0, 0.5, size=Q.shape)
+    for i in range(min(200, calls)):  # warm caches and allocators
+        robot.update(Q[i], Qd[i])
+    samples = []
+    clock = time.perf_counter
+    for q, qd in zip(Q, Qd, strict=True):
+        t0 = clock()
+        robot.update(q, qd)
+        samples.append(clock() - t0)
+    return _percentiles_us(samples)
+
+
+def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: int = 0) -> float:
+    """Vectorized tip positions per second (median over `repeats` batches)."""
+    Q = random_configurations(robot, batch, np.random.default_rng(seed))
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        robot.tip_positions(Q)
+        rates.append(batch / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api")
+"""What `sopra bench --only` can pick."""
+
+
+def run_bench(
+    robot: Robot,
+    loop_seconds: float = 10.0,
+    progress: Any = None,
+    only: tuple[str, ...] = PARTS,
+    realtime: bool = True,
+) -> dict[str, Any]:
+    """The benchmark figures of the parts in `only`, as one JSON-ready dict."""
+    from webapp.bench.loop import bench_control_step, bench_loop
+
+    say = progress or (lambda _msg: None)
+    out: dict[str, Any] = {
+        "robot": robot.description.name,
+        "nq": robot.nq,
+        "chain_joints": robot.model.nq,
+    }
+    if "model" in only:
+        say("model update (5000 calls)…")
+        out["model_update_us"] = bench_model_update(robot)
+    if "fk" in only:
+        say("vectorized forward kinematics (5 × 100000 configurations)…")
+        out["fk_batch_per_s"] = bench_fk_batch(robot)
+    if "plant" in only:
+        say("simulated plant at 1 kHz (10 × 0.2 simulated seconds)…")
+        plant = bench_plant(robot)
+        out["plant_realtime_factor"] = plant["median"]
+        out["plant_realtime_factor_range"] = [plant["min"], plant["max"]]
+    if "zenoh" in only:
+        say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
+        from webapp.bench.zenoh_roundtrip import bench_zenoh_roundtrip
+
+        out["zenoh_roundtrip_us"] = bench_zenoh_roundtrip(1000, robot.n_channels)
+    if "control" in only:
+        say("control step: estimate + model + control + allocation (3000 frames)…")
+        out["control_step_us"] = bench_control_step(robot)
+    if "loop" in only:
+        say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
+        out["loop"] = bench_loop(robot, 500.0, loop_seconds, realtime)
+        say(f"control loop at 1 kHz for {loop_seconds / 2:g} s…")
+        out["loop_1khz"] = bench_loop(robot, 1000.0, loop_seconds / 2, realtime)
+    if "api" in only:
+        from webapp.bench.api_load import bench_api_state
+
+        say(
+            f"GET /api/state against sopra serve with 4 viewer clients: {loop_seconds:g} s "
+            f"without, then {loop_seconds:g} s with load (start-up and workspace first)…"
+        )
+        api = bench_api_state(loop_seconds, realtime=realtime)
+        out["api_state_rps"] = api["rps"]
+        out["api_state"] = api
+    return out
+
+
+def bench_plant(robot: Robot, sim_seconds: float = 2.0, runs: int = 10) -> dict[str, float]:
+    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process:
+    the median over `runs` stretches of `sim_seconds / runs` each (a stall of this VM spoils
+    one stretch, not the figure), with the slowest and fastest stretch beside it."""
+    from hw.sim.plant import SimPlant
+
+    plant = SimPlant(robot.description)
+    p = np.zeros(robot.n_channels)
+    p[0] = 0.5 * plant.limits_pa[0]
+    p[-1] = 0.8 * plant.limits_pa[-1]
+    plant.command(p, False)
+    plant.step(100)  # warm up
+    steps = max(1, int(sim_seconds / runs / plant.config.dt_s))
+    factors = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        plant.step(steps)
+        factors.append(steps * plant.config.dt_s / (time.perf_counter() - t0))
+    return {
+        "median": float(np.median(factors)),
+        "min": float(min(factors)),
+        "max": float(max(factors)),
+    }
+
+
+def format_report(result: dict[str, Any]) -> str:
+    """The figures of `run_bench` for a person, one part a line or two."""
+    lines: list[str] = []
+    out = lines.append
+    out(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
+    if "model_update_us" in result:
+        mu = result["model_update_us"]
+        out(f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}")
+    if "fk_batch_per_s" in result:
+        out(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
+    if "plant_realtime_factor" in result:
+        lo, hi = result["plant_realtime_factor_range"]
+        out(
+            f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process; "
+            f"median of 10 stretches of 0.2 s, range {lo:.1f}–{hi:.1f})"
+        )
+    if "zenoh_roundtrip_us" in result:
+        rt = result["zenoh_roundtrip_us"]
+        out(
+            f"zenoh_roundtrip_us p50 {rt['p50']:8.1f}   p99 {rt['p99']:8.1f}   "
+            f"(bare Zenoh p50 {rt['baseline_p50']:.1f}, p99 {rt['baseline_p99']:.1f}; "
+            f"ratio {rt['ratio_p50']:.2f})"
+        )
+    if "control_step_us" in result:
+        cs = result["control_step_us"]
+        out(f"control_step_us   p50 {cs['p50']:8.1f}   p99 {cs['p99']:8.1f}")
+    if "api_state" in result:
+        api = result["api_state"]
+        out(
+            f"api_state_rps     {api['rps']:,.0f} (GET /api/state, {api['connections']} "
+            f"keep-alive connections, {api['viewer_clients']} viewer clients; latency p50 "
+            f"{api['latency_ms_p50']:.1f} ms, p99 {api['latency_ms_p99']:.1f} ms; "
+            f"{api['errors']} errors)"
+        )
+        out(
+            f"  loop ({api['loop_scheduling']}) deadline misses: "
+            f"{api['miss_fraction_idle']:.2%} without the load, "
+            f"{api['miss_fraction_loaded']:.2%} at full load ({api['miss_rise_pp']:+.2f} points), "
+            f"{api['miss_fraction_paced']:.2%} at {api['paced_rps']:,.0f} requests/s "
+            f"({api['miss_rise_paced_pp']:+.2f} points); the machine's floor in the same "
+            f"phases {api['floor_fraction_idle']:.2%}, {api['floor_fraction_loaded']:.2%}, "
+            f"{api['floor_fraction_paced']:.2%}"
+        )
+        out(
+            f"  start-up: landing page and 3D view answer {api['startup_page_s']:.2f} s after "
+            f"`sopra serve` starts, the arm is held at {api['startup_arm_holding_s']:.2f} s"
+        )
+    if "loop" in result:
+        for key in ("loop", "loop_1khz"):
+            lp = result[key]
+            out(
+                f"{key:17} {lp['rate_hz']:.0f} Hz for {lp['seconds']:g} s, {lp['scheduling']} "
+                f"(Zenoh threads {lp['link_scheduling']}): "
+                f"deadline_miss_fraction {lp['deadline_miss_fraction']:.4%} "
+                f"({lp['misses']} of {lp['steps']}); compute p50 {lp['compute_us']['p50']:.0f} µs, "
+                f"p99 {lp['compute_us']['p99']:.0f} µs; start lateness p99 "
+                f"{lp['lateness_us']['p99']:.0f} µs; mocap→command p50 "
+                f"{lp['mocap_to_command_us']['p50']:.0f} µs"
+            )
+            bare = lp["bare_ticks"]
+            out(
+                f"{'':17} machine floor, a bare process ticking beside it ({bare['scheduling']}): "
+                f"{bare['deadline_miss_fraction']:.4%} ({bare['misses']} of {bare['steps']}; "
+                f"worst wake-up {bare['worst_lateness_us'] / 1e3:.1f} ms late); the loop's "
+                f"misses within 10 ms of one of those: {lp['misses_with_floor']} (by chance "
+                f"~{lp['misses_with_floor_by_chance']:.1f}), the rest "
+                f"{lp['own_miss_fraction']:.4%}"
+            )
+    return "\n".join(lines)

@@ -1,0 +1,89 @@
+"""Flags every command shares, the usage error (exit code 2) and stderr output."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from control.description import DEFAULT_DESCRIPTION_PATH
+from hw.keys import DEFAULT_ROBOT, Keys
+from hw.session import ZenohSettings
+
+
+class UsageError(ValueError):
+    """A flag's value is wrong (exit code 2)."""
+
+
+def stderr(message: str) -> None:
+    """Progress and errors go to stderr, so `--json` keeps stdout to one document."""
+    print(message, file=sys.stderr, flush=True)
+
+
+def add_common(parser: argparse.ArgumentParser, json_output: bool = False) -> None:
+    """--config and --robot, which every command takes; --json for those that print results."""
+    if json_output:
+        parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help=f"robot description TOML (default: the shipped {DEFAULT_DESCRIPTION_PATH.name})",
+    )
+    parser.add_argument(
+        "--robot",
+        default=DEFAULT_ROBOT,
+        metavar="ID",
+        help=f"robot id in the Zenoh namespace sopra/<ID> (default {DEFAULT_ROBOT})",
+    )
+
+
+def add_realtime_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="keep the control loop's thread under normal scheduling (by default it asks the "
+        "OS for SCHED_FIFO, which needs root or CAP_SYS_NICE, and runs normally without)",
+    )
+
+
+def add_zenoh_flags(
+    parser: argparse.ArgumentParser, connect: str | None, listen: str | None
+) -> None:
+    """--zenoh-connect / --zenoh-listen with this command's defaults (read by `zenoh_settings`)."""
+    parser.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to, repeatable (default: {connect or 'none'})",
+    )
+    parser.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on, repeatable (default: {listen or 'none'})",
+    )
+    parser.set_defaults(zenoh_default_connect=connect, zenoh_default_listen=listen)
+
+
+def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
+    """Zenoh settings from the `--zenoh-*` flags (one clear error for a bad endpoint)."""
+    connect = args.zenoh_connect or (
+        [args.zenoh_default_connect] if args.zenoh_default_connect else []
+    )
+    listen = args.zenoh_listen or ([args.zenoh_default_listen] if args.zenoh_default_listen else [])
+    try:
+        return ZenohSettings(listen=tuple(listen), connect=tuple(connect))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def robot_keys(args: argparse.Namespace) -> Keys:
+    """The key expressions of `--robot` (a bad id is a usage error)."""
+    try:
+        return Keys(args.robot)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None

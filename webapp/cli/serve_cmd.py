@@ -1,0 +1,103 @@
+"""`sopra serve`: the served system (control loop, Zenoh link, viewer, REST API)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hw.session import DEFAULT_ENDPOINT
+from webapp.cli.common import (
+    UsageError,
+    add_common,
+    add_realtime_flag,
+    add_zenoh_flags,
+    robot_keys,
+    stderr,
+    zenoh_settings,
+)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvloop
+
+    from control.description import load_description
+    from webapp.core.access import check_origin, operator_token
+    from webapp.core.runtime import ServeSettings
+    from webapp.serve import ServeError, serve
+
+    description = load_description(args.config)
+    zenoh = zenoh_settings(args)
+    robot_keys(args)
+    try:
+        origins = tuple(check_origin(o) for o in args.cors_origin or ())
+        access = operator_token(args.host, args.token)
+        settings = ServeSettings(
+            host=args.host,
+            api_port=args.api_port,
+            viser_port=args.viser_port,
+            zenoh_listen=zenoh.listen,
+            zenoh_connect=zenoh.connect,
+            sim=not args.no_sim,
+            rate_hz=args.rate,
+            realtime=not args.no_realtime,
+            robot=args.robot,
+            config_path=args.config,
+            data_dir=args.data_dir,
+            token=access.token,
+            cors_origins=origins,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if access.generated:
+        print(
+            f"sopra serve: --host {args.host} is not loopback, so commands need the operator "
+            f"token (generated, shown only now):\n  {access.token}\n"
+            f"  send it as `Authorization: Bearer <token>`; the e-stop never needs it",
+            flush=True,
+        )
+    try:
+        # uvloop: the API's event loop costs about half the CPU per request of asyncio's.
+        uvloop.run(serve(settings, description, say=lambda m: print(m, flush=True)))
+    except ServeError as exc:
+        stderr(f"sopra: error: {exc}")
+        return 1
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="the server: control loop, 3D viewer, REST API (simulated plant by default)",
+        description="Runs the controller loop and the Zenoh link, serves the 3D viewer (viser) "
+        "and the REST API (FastAPI), and by default starts `sopra bridge sim` as a child "
+        "process. Open the printed URLs in a browser.",
+    )
+    add_common(p)
+    add_zenoh_flags(p, connect=None, listen=DEFAULT_ENDPOINT)
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--api-port", type=int, default=8000, metavar="PORT", help="default 8000")
+    p.add_argument("--viser-port", type=int, default=8080, metavar="PORT", help="default 8080")
+    p.add_argument("--no-sim", action="store_true", help="use real bridges, start no simulator")
+    p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
+    add_realtime_flag(p)
+    p.add_argument(
+        "--token",
+        default=None,
+        help="operator token for mutating endpoints (generated and printed when --host is "
+        "not loopback and none is given)",
+    )
+    p.add_argument(
+        "--cors-origin",
+        action="append",
+        metavar="ORIGIN",
+        help="browser origin allowed to call the API cross-origin, e.g. https://lab.example:8443 "
+        "(repeatable; none by default: no CORS headers)",
+    )
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("sopra-data"),
+        metavar="DIR",
+        help="recordings and task store (default ./sopra-data)",
+    )
+    p.set_defaults(func=cmd_serve)

@@ -1,0 +1,500 @@
+"""The control loop: `ControlLoop` runs the controller at a fixed rate against a `Link`,
+newest mocap estimate in, valve command out, with the mocap watchdogs (hold, then vent and
+latch), the step guard, fault tracking and telemetry; `LoopStats` keeps its timing.
+
+Why: docs/architecture.md, "Control loop".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import re
+import statistics
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.controller import Controller, ControlOutput, Reference
+from control.estimator import Estimator
+from control.trajectories import Trajectory
+from hw.frames import frame_bodies
+from hw.link import Link, age_s
+from hw.messages import TelemetryState, ValveCommand, as_floats
+from webapp.core.scheduling import NOT_ASKED, raise_thread_priority
+
+Array = NDArray[np.float64]
+SPIN_S = 0.0012
+"""The last part of each wait is slept outside asyncio, for sub-ms tick accuracy [s]."""
+DEFAULT_FRAME_PERIOD_S = 1.0 / 200.0
+"""Mocap frame period assumed until enough frames arrived to measure it [s]."""
+FRAME_PERIOD_WINDOW = 64
+"""Recent frame intervals the period estimate takes the median of."""
+MIN_INTERVALS = 8
+LATCHED_SUFFIX = "vented, latched until POST /api/reset"
+STEP_FAILED = f"internal error in the control step (see the server log): {LATCHED_SUFFIX}"
+STEP_ERROR_LOG_S = 5.0
+"""A step error is logged with its traceback at most this often [s]."""
+_log = logging.getLogger(__name__)
+_DIGITS = re.compile(r"\d+")
+
+
+def next_tick_after(tick_ns: int, end_ns: int, period_ns: int) -> tuple[int, int]:
+    """The next tick to run after the step due at `tick_ns` ended at `end_ns`, and the ticks
+    missed: 0 in time; else 1 for the late step plus every tick it ran over (those are
+    skipped, not run late to catch up). The loop and the bench's bare ticker both count so."""
+    tick_ns += period_ns
+    if end_ns <= tick_ns:
+        return tick_ns, 0
+    skipped = (end_ns - tick_ns) // period_ns
+    return tick_ns + skipped * period_ns, 1 + skipped
+
+
+RATE_HZ_MIN, RATE_HZ_MAX = 1.0, 2000.0
+"""Control rates the loop accepts [Hz]."""
+
+
+def check_rate_hz(rate_hz: float) -> float:
+    """`rate_hz` if the loop can run at it, else ValueError naming the bounds."""
+    if not RATE_HZ_MIN <= rate_hz <= RATE_HZ_MAX:
+        raise ValueError(
+            f"control rate must be in [{RATE_HZ_MIN:g}, {RATE_HZ_MAX:g}] Hz, got {rate_hz:g}"
+        )
+    return rate_hz
+
+
+@dataclass
+class LoopStats:
+    """Step timing kept for the API and `sopra bench` (last `window` steps + counters)."""
+
+    window: int = 20000
+
+    def __post_init__(self) -> None:
+        self.scheduling = "not running"
+        """How the loop's thread is scheduled (set by `ControlLoop.run`)."""
+        self.link_scheduling = NOT_ASKED
+        """How the link's Zenoh threads were started (set by whoever opened the link)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the timings and counters (measure from now)."""
+        self.compute_us: deque[float] = deque(maxlen=self.window)
+        self.lateness_us: deque[float] = deque(maxlen=self.window)
+        self.latency_us: deque[float] = deque(maxlen=self.window)
+        self.steps = 0
+        self.misses = 0
+        self.step_errors = 0
+        """Steps that raised (`ControlLoop.guarded_step`): each one vented and latched."""
+        self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
+        """(clock_ns at the late step's end, ticks missed there) of recent misses."""
+
+    def count(self, end_ns: int, missed: int) -> None:
+        """One step that ended at `end_ns` with `missed` ticks (`next_tick_after`): skipped
+        ticks count as steps and as misses."""
+        self.steps += max(1, missed)
+        if missed:
+            self.misses += missed
+            self.miss_events.append((end_ns, missed))
+
+    def copy(self) -> LoopStats:
+        """A detached copy (the windows copied), to summarize off the loop's thread."""
+        out = LoopStats(self.window)
+        out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
+        out.steps, out.misses, out.step_errors = self.steps, self.misses, self.step_errors
+        for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
+            getattr(out, name).extend(getattr(self, name))
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: deque[float]) -> dict[str, float | None]:
+            if not values:
+                return {"p50": None, "p99": None, "max": None}
+            arr = np.fromiter(values, float)
+            return {
+                "p50": float(np.percentile(arr, 50)),
+                "p99": float(np.percentile(arr, 99)),
+                "max": float(arr.max()),
+            }
+
+        return {
+            "scheduling": self.scheduling,
+            "link_scheduling": self.link_scheduling,
+            "steps": self.steps,
+            "misses": self.misses,
+            "step_errors": self.step_errors,
+            "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
+            "compute_us": pct(self.compute_us),
+            "lateness_us": pct(self.lateness_us),
+            "mocap_to_command_us": pct(self.latency_us),
+        }
+
+
+class ControlLoop:
+    """Runs `Controller` at `rate_hz` against a `Link`."""
+
+    def __init__(
+        self,
+        controller: Controller,
+        estimator: Estimator,
+        link: Link,
+        rate_hz: float = 200.0,
+        telemetry_hz: float = 50.0,
+        stale_safe_s: float = 0.5,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        hold_periods: float = 3.0,
+        realtime: bool = True,
+    ) -> None:
+        check_rate_hz(rate_hz)
+        self.controller = controller
+        self.estimator = estimator
+        self.link = link
+        self.rate_hz = rate_hz
+        self.period_ns = round(1e9 / rate_hz)
+        self.telemetry_every = max(1, round(rate_hz / telemetry_hz))
+        self.stale_safe_s = stale_safe_s
+        """No fresh mocap for longer than this: safe state and a latched fault [s]."""
+        self.hold_periods = hold_periods
+        """No fresh mocap for more than this many frame periods: hold the last pressures."""
+        self.clock_ns = clock_ns
+        self.realtime = realtime
+        """`run()` asks for SCHED_FIFO on its thread (see `webapp.core.scheduling`)."""
+        self.stats = LoopStats()
+        self.seq = 0
+        self.gripper_closed = False
+        self.estop = False
+        self.mode = "safe"
+        self.faults: list[str] = []
+        self.target_m: Array | None = None
+        self._trajectory: tuple[Trajectory, int] | None = None
+        self.last_output: ControlOutput | None = None
+        self.last_command: ValveCommand | None = None
+        self._last_seq_used = -1
+        self._frame_arrival_ns = 0
+        """Arrival of the newest fresh frame (new seq, taken by the estimator) [ns]."""
+        self._intervals_ns: deque[float] = deque(maxlen=FRAME_PERIOD_WINDOW)
+        self._period_s = DEFAULT_FRAME_PERIOD_S
+        self.latched: list[str] = []
+        """Faults that keep the safe state until `clear_latched()` (POST /api/reset)."""
+        self.fault_log: deque[tuple[int, str, bool]] = deque(maxlen=1000)
+        """Fault transitions: (clock_ns, fault text, True when raised / False when cleared)."""
+        self.on_fault: Callable[[str, bool], None] | None = None
+        """Called on the loop thread with (fault, raised) at each fault transition."""
+        self._fault_keys: dict[str, str] = {}
+        self._fault_texts: list[str] = []
+        """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
+        self._error_logged_ns: dict[str, int] = {}
+        """When each kind of step error was last logged (`_log_error`) [ns]."""
+        self._stop = asyncio.Event()
+        self._run_loop: asyncio.AbstractEventLoop | None = None
+        self.lock = threading.RLock()
+        """Held by each step and each command: `sopra serve` runs the loop on its own thread,
+        and commands arrive from the API's thread."""
+        self.on_telemetry: Callable[[TelemetryState], None] | None = None
+        """Called on the loop thread with each telemetry state published."""
+        self.on_command: Callable[[ValveCommand], None] | None = None
+        """Called on the loop thread with each valve command published (the recorder: it
+        must only enqueue)."""
+
+    # --- commands (call on the loop thread) ------------------------------------------------
+    def set_target(self, position_m: Array) -> None:
+        """Hold the tip at a point (replaces any trajectory)."""
+        with self.lock:
+            self.target_m = np.asarray(position_m, dtype=float).copy()
+            self._trajectory = None
+            self.controller.reset()
+
+    def play(self, trajectory: Trajectory) -> None:
+        """Follow a trajectory from now; afterwards hold its end point."""
+        with self.lock:
+            self._trajectory = (trajectory, self.clock_ns())
+            self.target_m = trajectory.sample(trajectory.duration_s).position_m
+            self.controller.reset()
+
+    @property
+    def active_trajectory(self) -> Trajectory | None:
+        """The trajectory being followed, None while holding a point."""
+        return None if self._trajectory is None or self.trajectory_done() else self._trajectory[0]
+
+    def trajectory_done(self) -> bool:
+        if self._trajectory is None:
+            return True
+        traj, t0 = self._trajectory
+        return (self.clock_ns() - t0) * 1e-9 >= traj.duration_s
+
+    def reference(self, now_ns: int) -> Reference | None:
+        if self._trajectory is not None:
+            traj, t0 = self._trajectory
+            t_s = (now_ns - t0) * 1e-9
+            if t_s < traj.duration_s:
+                return traj.sample(t_s)
+            self._trajectory = None  # ended: hold its end point (target_m), mode "holding"
+        return None if self.target_m is None else Reference.hold(self.target_m)
+
+    def stop(self) -> None:
+        """End `run()` after its current tick; safe to call from any thread."""
+        loop = self._run_loop
+        if loop is not None and loop.is_running():
+            loop.call_soon_threadsafe(self._stop.set)
+        else:
+            self._stop.set()
+
+    # --- the loop ----------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Tick at `rate_hz` until `stop()`."""
+        self._run_loop = asyncio.get_running_loop()
+        restore: Callable[[], None] = lambda: None  # noqa: E731
+        if self.realtime:
+            self.stats.scheduling, restore = raise_thread_priority()
+        else:
+            self.stats.scheduling = NOT_ASKED
+        try:
+            await self._ticks()
+        finally:
+            restore()
+
+    async def _ticks(self) -> None:
+        period = self.period_ns
+        next_tick = self.clock_ns()
+        while not self._stop.is_set():
+            now = self.clock_ns()
+            if now < next_tick:
+                remaining = (next_tick - now) * 1e-9
+                if remaining > SPIN_S:
+                    # asyncio's timers fire up to 1 ms late (epoll rounds up to whole ms):
+                    # wake early and sleep the rest precisely below.
+                    await asyncio.sleep(remaining - SPIN_S)
+                    continue
+                time.sleep(remaining)  # < SPIN_S; blocks the loop for that long at most
+            start = self.clock_ns()
+            self.stats.lateness_us.append((start - next_tick) / 1e3)
+            with self.lock:
+                self.guarded_step(start)
+            end = self.clock_ns()
+            self.stats.compute_us.append((end - start) / 1e3)
+            next_tick, missed = next_tick_after(next_tick, end, period)
+            self.stats.count(end, missed)
+            await asyncio.sleep(0)  # let other tasks (API, viewer) run every tick
+
+    def _take_frame(self, now_ns: int) -> bool:
+        """Feed the newest frame to the estimator; True when it was fresh and taken."""
+        latest = self.link.latest_mocap
+        if latest is None:
+            return False
+        frame, arrival = latest
+        if frame.seq == self._last_seq_used:
+            return False  # nothing new, or a frozen source repeating its frame: not fresh
+        self._last_seq_used = frame.seq
+        bodies = frame_bodies(frame)
+        last = self.estimator.estimate
+        est = self.estimator.update(frame.seq, frame.t_ns, bodies)
+        if est is None and last is not None and self.latched:
+            age = self.frame_age_s(now_ns)
+            if age is not None and age > self.stale_safe_s:
+                # A restarted mocap source counts seq from 0 again: start over from it.
+                self.estimator.reset()
+                est = self.estimator.update(frame.seq, frame.t_ns, bodies)
+                last = None
+        if est is None:
+            return False
+        if last is not None and est.seq > last.seq and self._frame_arrival_ns:
+            self._intervals_ns.append((arrival - self._frame_arrival_ns) / (est.seq - last.seq))
+            if len(self._intervals_ns) >= MIN_INTERVALS:
+                # statistics.median: np.median costs ~30 µs on 64 values, this ~3 µs
+                median_s = statistics.median(self._intervals_ns) * 1e-9
+                self._period_s = min(max(median_s, 1e-4), self.stale_safe_s / self.hold_periods)
+        self._frame_arrival_ns = arrival
+        return True
+
+    def frame_period_s(self) -> float:
+        """Mocap frame period, the median of recent arrival intervals per seq step [s]."""
+        return self._period_s
+
+    def hold_after_s(self) -> float:
+        """No fresh mocap for longer than this: the last pressures are held [s]."""
+        return self.hold_periods * self._period_s
+
+    def frame_age_s(self, now_ns: int) -> float | None:
+        """Time since the newest fresh frame arrived [s], None before the first."""
+        if not self._frame_arrival_ns:
+            return None
+        return age_s(now_ns, self._frame_arrival_ns)
+
+    def latch(self, fault: str) -> None:
+        """Keep the safe state with `fault` until `clear_latched()` (any thread)."""
+        with self.lock:
+            if fault not in self.latched:
+                self.latched.append(fault)
+
+    def clear_latched(self) -> list[str]:
+        """Forget the latched faults (re-arm); returns them."""
+        with self.lock:
+            cleared, self.latched = self.latched, []
+            return cleared
+
+    def _track_faults(self, now_ns: int, faults: list[str]) -> None:
+        """Log raised and cleared faults; numbers (ages) don't make a fault new."""
+        if faults == self._fault_texts:
+            return  # the same texts as last step (most steps): same keys, no transition
+        self._fault_texts = faults
+        keys = {_DIGITS.sub("#", f): f for f in faults}
+        for key, text in keys.items():
+            if key not in self._fault_keys:
+                self.fault_log.append((now_ns, text, True))
+                if self.on_fault is not None:
+                    self.on_fault(text, True)
+        for key, text in self._fault_keys.items():
+            if key not in keys:
+                self.fault_log.append((now_ns, text, False))
+                if self.on_fault is not None:
+                    self.on_fault(text, False)
+        self._fault_keys = keys
+
+    def step(self, now_ns: int) -> None:
+        """One control period."""
+        fresh = self._take_frame(now_ns)
+        est = self.estimator.estimate
+        age = self.frame_age_s(now_ns)
+        pressure = np.zeros(self.controller.robot.n_channels)
+        faults: list[str] = []
+        ran = False
+        if (
+            est is not None
+            and age is not None
+            and age > self.stale_safe_s
+            and not any(f.startswith("mocap stale") for f in self.latched)
+        ):
+            self.latched.append(f"mocap stale {age * 1e3:.0f} ms: {LATCHED_SUFFIX}")
+        if self.estop:
+            mode, faults = "estop", list(self.latched)
+        elif self.latched:
+            mode, faults = "safe", list(self.latched)
+        elif est is None or age is None:
+            mode, faults = "safe", ["no mocap estimate"]
+        elif age > self.hold_after_s():
+            # Stale: repeat the last command rather than run the controller on old data.
+            if self.last_command is not None:
+                pressure = self.last_command.pressure_pa
+            mode = "running" if self._trajectory is not None else "holding"
+            faults = [f"mocap stale {age * 1e3:.0f} ms: holding pressures"]
+        else:
+            ref = self.reference(now_ns)
+            if ref is None:
+                self.set_target(est.p_world_tip)  # first estimate: hold where we are
+                ref = Reference.hold(est.p_world_tip)
+            out = self.controller.step(
+                est.q, est.q_dot, ref, 1.0 / self.rate_hz, p_world_tip=est.p_world_tip
+            )
+            self.last_output = out
+            pressure = out.pressure_pa
+            ran = True
+            mode = "running" if self._trajectory is not None else "holding"
+            if out.unreachable:
+                faults.append("target unreachable: holding")
+        self._send(pressure)
+        if ran and fresh:  # the first command computed from this frame
+            self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
+        self.mode, self.faults = mode, faults
+        self._track_faults(now_ns, faults)
+        if self.seq % self.telemetry_every == 0:
+            self._publish_telemetry(now_ns)
+
+    def _send(self, pressure_pa: Array | list[float]) -> None:
+        """Publish the valve command; `seq` counts published commands only (a gap on the
+        wire is a lost command, never one that failed validation here)."""
+        cmd = ValveCommand(
+            seq=self.seq + 1,
+            t_ns=time.time_ns(),
+            pressure_pa=as_floats(pressure_pa),
+            gripper_closed=self.gripper_closed,
+        )
+        self.link.publish_valve_command(cmd)
+        self.seq = cmd.seq
+        self.last_command = cmd
+        if self.on_command is not None:
+            self.on_command(cmd)
+
+    def _publish_telemetry(self, now_ns: int) -> None:
+        state = self.telemetry(now_ns)
+        self.link.publish_telemetry(state)
+        if self.on_telemetry is not None:
+            self.on_telemetry(state)
+
+    def publish_now(self) -> None:
+        """Run a step at once (e.g. to send the safe state right after an e-stop)."""
+        with self.lock:
+            self.guarded_step(self.clock_ns())
+
+    def guarded_step(self, now_ns: int) -> None:
+        """`step`, where an exception means the safe state instead of the end of the loop.
+
+        An error in a step is a bug (ours or a dependency's), and no step after it can be
+        trusted. So it latches `STEP_FAILED`, all channels are vented at once, and the loop
+        goes on ticking. The failure is shown as any fault is: mode, faults, a fault event
+        and telemetry (each tried on its own: the error may be in one of them). Without
+        this, the loop would die and the last pressures would stay on until the bridge's
+        watchdog vented them, with the server still up and unable to command. Each kind of
+        error is logged with its traceback at most once every `STEP_ERROR_LOG_S`."""
+        try:
+            self.step(now_ns)
+        except Exception as exc:
+            self.stats.step_errors += 1
+            self.latch(STEP_FAILED)
+            count = self.stats.step_errors
+            self._log_error(now_ns, "control step failed (%d so far): %s", count, exc)
+            self.mode = "estop" if self.estop else "safe"
+            self.faults = list(self.latched)
+            n = self.controller.robot.n_channels
+            sent = self._try(now_ns, "the safe state", lambda: self._send([0.0] * n))
+            self._try(now_ns, "the fault", lambda: self._track_faults(now_ns, self.faults))
+            if not sent or self.seq % self.telemetry_every == 0:
+                self._try(now_ns, "telemetry", lambda: self._publish_telemetry(now_ns))
+
+    def _try(self, now_ns: int, what: str, action: Callable[[], None]) -> bool:
+        """`action()` after a failed step; False (logged) if it failed too."""
+        try:
+            action()
+        except Exception as exc:  # the link itself may be broken: the bridge's watchdog vents
+            self._log_error(now_ns, f"after a failed step, {what} failed too: %s", exc)
+            return False
+        return True
+
+    def _log_error(self, now_ns: int, message: str, *args: object) -> None:
+        """`_log.exception`, at most once every `STEP_ERROR_LOG_S` per `message`."""
+        if now_ns - self._error_logged_ns.get(message, -(2**62)) >= STEP_ERROR_LOG_S * 1e9:
+            self._error_logged_ns[message] = now_ns
+            _log.exception(message, *args)
+
+    def telemetry(self, now_ns: int) -> TelemetryState:
+        """The current state as the wire and the API show it."""
+        est = self.estimator.estimate
+        nq = self.controller.robot.nq
+        q = est.q if est is not None else np.zeros(nq)
+        q_dot = est.q_dot if est is not None else np.zeros(nq)
+        tip = est.p_world_tip if est is not None else np.zeros(3)
+        target = self.target_m if self.target_m is not None else tip
+        measured = self.link.latest_valve_state
+        age = self.frame_age_s(now_ns)  # of fresh frames: a frozen source shows as stale
+        if age is None:
+            age = self.link.mocap_age_s(now_ns)
+        return TelemetryState(
+            t_ns=time.time_ns(),
+            q=as_floats(q),
+            q_dot=as_floats(q_dot),
+            tip_position_m=as_floats(tip),
+            target_position_m=as_floats(target),
+            tip_error_m=float(np.linalg.norm(target - tip)),
+            pressure_pa=list(self.last_command.pressure_pa) if self.last_command else [],
+            measured_pressure_pa=list(measured[0].pressure_pa) if measured else [],
+            prismatic_enabled=self.controller.prismatic_enabled,
+            gripper_closed=self.gripper_closed,
+            mode=self.mode,  # type: ignore[arg-type]
+            faults=list(self.faults),
+            mocap_age_s=age,
+            valve_state_age_s=age_s(now_ns, measured[1]) if measured else None,
+        )
