@@ -14,6 +14,7 @@ from typing import Any, NamedTuple, Self, TypeVar
 
 import zenoh
 
+from hw.frames import in_mount_frame
 from hw.keys import Keys
 from hw.messages import (
     MalformedLog,
@@ -202,8 +203,9 @@ class Link(_Endpoint):
 
     Create and use it on the loop thread. Optional callbacks run on the loop thread with the
     message and its arrival time [ns] (`clock_ns`, monotonic by default):
-    on_mocap(frame, arrival_ns), on_valve_state(state, arrival_ns), on_alive(name, alive) with
-    name "valves" or "mocap".
+    on_mocap(frame, arrival_ns) with the frame as it came, on_valve_state(state, arrival_ns),
+    on_alive(name, alive) with name "valves" or "mocap". `latest_mocap` holds the newest frame
+    in the mount frame (`hw.frames.in_mount_frame`).
     """
 
     def __init__(
@@ -251,7 +253,8 @@ class Link(_Endpoint):
         if self._closing:
             self._count(dropped=True)
             return
-        self._latest_mocap = (frame, arrival_ns)
+        # Kept in the mount frame, the one the server works in; recorded as it came.
+        self._latest_mocap = (in_mount_frame(frame), arrival_ns)
         self._count()
         if self._on_mocap is not None:
             self._on_mocap(frame, arrival_ns)

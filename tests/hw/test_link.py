@@ -60,9 +60,13 @@ def cmd(seq: int) -> ValveCommand:
     return ValveCommand(seq=seq, t_ns=time.monotonic_ns(), pressure_pa=p, gripper_closed=True)
 
 
-def frame(seq: int) -> MocapFrame:
-    tip = MocapBody(name="tip", position_m=[0.0, 0.01 * seq, -0.5], wxyz=[1.0, 0, 0, 0], valid=True)
-    return MocapFrame(seq=seq, t_ns=time.monotonic_ns(), bodies=[tip])
+def frame(seq: int, mount_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> MocapFrame:
+    """A capture of the mount at `mount_m` (unturned) and the tip 0.5 m below it."""
+    x, y, z = mount_m
+    mount = MocapBody(name="mount", position_m=[x, y, z], wxyz=[1.0, 0, 0, 0], valid=True)
+    p_tip = [x, y + 0.01 * seq, z - 0.5]
+    tip = MocapBody(name="tip", position_m=p_tip, wxyz=[1.0, 0, 0, 0], valid=True)
+    return MocapFrame(seq=seq, t_ns=time.monotonic_ns(), bodies=[mount, tip])
 
 
 def telemetry(t_ns: int) -> TelemetryState:
@@ -141,6 +145,28 @@ def test_valve_command_reaches_bridge(endpoint: str, closing: Closer) -> None:
     asyncio.run(main())
 
 
+def test_latest_mocap_is_in_the_mount_frame(endpoint: str, closing: Closer) -> None:
+    """A capture with the mount 2 m off the origin: on_mocap gets it as sent, `latest_mocap`
+    holds it relative to the mount (the recorder keeps the wire's frame, the loop the mount's)."""
+
+    async def main() -> None:
+        delivered: list[MocapFrame] = []
+        link, bridge, _ = start_pair(endpoint, closing, on_mocap=lambda f, _a: delivered.append(f))
+        await publish_until(
+            lambda seq: bridge.publish_mocap_frame(frame(seq, mount_m=(2.0, -1.0, 1.5))),
+            lambda: bool(delivered),
+            "a mocap frame at the link",
+        )
+        assert delivered[0].bodies[0].position_m == [2.0, -1.0, 1.5]
+        latest = link.latest_mocap
+        assert latest is not None
+        mount, tip = latest[0].bodies
+        assert mount.position_m == [0.0, 0.0, 0.0]
+        assert tip.position_m == pytest.approx([0.0, 0.01 * latest[0].seq, -0.5], abs=1e-12)
+
+    asyncio.run(main())
+
+
 def test_mocap_frame_is_delivered_on_the_loop_thread(endpoint: str, closing: Closer) -> None:
     """A frame from the bridge reaches the Link's loop thread, with its arrival time."""
 
@@ -166,7 +192,7 @@ def test_mocap_frame_is_delivered_on_the_loop_thread(endpoint: str, closing: Clo
         assert got == sent[got.seq]
         assert t0 <= arrival_ns <= time.monotonic_ns()
         latest = link.latest_mocap
-        assert latest is not None and latest[0] == delivered[-1][0]
+        assert latest is not None and latest[0] == delivered[-1][0]  # the mount at the origin
         age = link.mocap_age_s()
         assert age is not None and 0 <= age < 1.0
         assert link.stats.received == len(delivered) and link.stats.malformed == 0

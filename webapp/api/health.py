@@ -22,9 +22,11 @@ async def health(runtime: RuntimeDep, control: ControlDep) -> HealthPublic:
     age = control.frame_age_s(now)  # of fresh frames: a frozen mocap source shows as stale
     if age is None and link is not None:
         age = link.mocap_age_s(now)
+    alive = {"valves": bool(link and link.valves_alive), "mocap": bool(link and link.mocap_alive)}
     return HealthPublic(
-        valves_alive=bool(link and link.valves_alive),
-        mocap_alive=bool(link and link.mocap_alive),
+        valves_alive=alive["valves"],
+        mocap_alive=alive["mocap"],
+        missing_bridges=[name for name, up in alive.items() if not up],
         mocap_age_s=age,
         valve_state_age_s=age_s(now, measured[1]) if measured else None,
         mode=control.mode,

@@ -99,6 +99,8 @@ class HealthPublic(BaseModel):
     """A valve bridge's liveliness token is present."""
     mocap_alive: bool
     """A mocap bridge's liveliness token is present."""
+    missing_bridges: list[str]
+    """The bridges whose liveliness token is absent: "valves", "mocap" (empty when both are up)."""
     mocap_age_s: float | None
     """Age of the newest mocap frame [s]; None before the first."""
     valve_state_age_s: float | None

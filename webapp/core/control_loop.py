@@ -355,6 +355,12 @@ class ControlLoop:
                     self.on_fault(text, False)
         self._fault_keys = keys
 
+    def missing_bridges(self) -> list[str]:
+        """A fault text for each bridge whose liveliness token is absent (valve, mocap)."""
+        link = self.link
+        present = (("valve", link.valves_alive), ("mocap", link.mocap_alive))
+        return [f"{name} bridge not connected" for name, alive in present if not alive]
+
     def step(self, now_ns: int) -> None:
         """One control period."""
         fresh = self._take_frame(now_ns)
@@ -396,6 +402,7 @@ class ControlLoop:
             mode = "running" if self._trajectory is not None else "holding"
             if out.unreachable:
                 faults.append("target unreachable: holding")
+        faults += self.missing_bridges()
         self._send(pressure)
         if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)

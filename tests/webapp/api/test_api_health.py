@@ -21,6 +21,8 @@ def test_health_reports_live_links(http: httpx.Client) -> None:
     assert body["status"] == "ok"
     assert body["valves_alive"] is True
     assert body["mocap_alive"] is True
+    assert body["missing_bridges"] == []
+    assert not [f for f in body["faults"] if "not connected" in f]
     assert 0.0 <= body["mocap_age_s"] < 0.5
     assert body["mode"] == "holding"
     # A frame late by over 15 ms on a loaded machine shows as a passing "holding pressures"

@@ -50,6 +50,7 @@ class FakeLink:
         self.latest_mocap: tuple[MocapFrame, int] | None = None
         self.latest_valve_state = None
         self.valves_alive = True
+        self.mocap_alive = True
         self.is_open = False  # events are not published
         self.commands: list[ValveCommand] = []
         self.telemetry: list[TelemetryState] = []
@@ -416,3 +417,28 @@ def test_a_failed_step_during_an_estop_stays_estop(stepper: Stepper) -> None:
     stepper.loop.estimator.update = injected_error  # type: ignore[method-assign]
     stepper.guarded_tick()
     assert stepper.loop.mode == "estop" and stepper.pressures == [0.0] * N
+
+
+def test_faults_name_the_bridge_that_is_not_connected(stepper: Stepper) -> None:
+    """While a bridge's liveliness is absent, `faults` names it; one raise and one clear each."""
+    events: list[tuple[str, bool]] = []
+    stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
+    stepper.tick(n=3)
+    assert stepper.loop.faults == []
+    stepper.link.mocap_alive = False
+    stepper.tick(n=5)
+    assert "mocap bridge not connected" in stepper.loop.faults
+    stepper.link.valves_alive = False
+    stepper.tick(n=5)
+    assert {"mocap bridge not connected", "valve bridge not connected"} <= set(stepper.loop.faults)
+    stepper.link.mocap_alive = stepper.link.valves_alive = True
+    stepper.tick(n=5)
+    assert stepper.loop.faults == []
+    assert events[:2] == [
+        ("mocap bridge not connected", True),
+        ("valve bridge not connected", True),
+    ]
+    assert sorted(events[2:]) == [
+        ("mocap bridge not connected", False),
+        ("valve bridge not connected", False),
+    ]
