@@ -43,6 +43,22 @@ STEP_ERROR_LOG_S = 5.0
 """A step error is logged with its traceback at most this often [s]."""
 _log = logging.getLogger(__name__)
 _DIGITS = re.compile(r"\d+")
+EPISODE_GAP_S = 1.0
+"""A fault that comes back within this time continues its episode: operators and remote
+monitors get one event when an episode starts and one, with its length, when it ends [s]."""
+
+
+@dataclass
+class _Episode:
+    """One fault episode as the event log reports it."""
+
+    text: str
+    """The fault's text when the episode began."""
+    start_ns: int
+    cleared_ns: int | None = None
+    """When the fault last went away (None while present) [ns]."""
+    times: int = 1
+    """How often the fault was raised within the episode."""
 
 
 def next_tick_after(tick_ns: int, end_ns: int, period_ns: int) -> tuple[int, int]:
@@ -186,6 +202,7 @@ class ControlLoop:
         self.on_fault: Callable[[str, bool], None] | None = None
         """Called on the loop thread with (fault, raised) at each fault transition."""
         self._fault_keys: dict[str, str] = {}
+        self._episodes: dict[str, _Episode] = {}
         self._fault_texts: list[str] = []
         """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
         self._error_logged_ns: dict[str, int] = {}
@@ -338,7 +355,10 @@ class ControlLoop:
             return cleared
 
     def _track_faults(self, now_ns: int, faults: list[str]) -> None:
-        """Log raised and cleared faults; numbers (ages) don't make a fault new."""
+        """Log raised and cleared faults (`fault_log`, every transition); numbers (ages) don't
+        make a fault new. `on_fault` hears of episodes (`EPISODE_GAP_S`), not transitions."""
+        if self._episodes:
+            self._end_episodes(now_ns)
         if faults == self._fault_texts:
             return  # the same texts as last step (most steps): same keys, no transition
         self._fault_texts = faults
@@ -346,14 +366,31 @@ class ControlLoop:
         for key, text in keys.items():
             if key not in self._fault_keys:
                 self.fault_log.append((now_ns, text, True))
-                if self.on_fault is not None:
-                    self.on_fault(text, True)
+                episode = self._episodes.get(key)
+                if episode is None:
+                    self._episodes[key] = _Episode(text, now_ns)
+                    if self.on_fault is not None:
+                        self.on_fault(text, True)
+                else:
+                    episode.cleared_ns = None
+                    episode.times += 1
         for key, text in self._fault_keys.items():
             if key not in keys:
                 self.fault_log.append((now_ns, text, False))
-                if self.on_fault is not None:
-                    self.on_fault(text, False)
+                self._episodes[key].cleared_ns = now_ns
         self._fault_keys = keys
+
+    def _end_episodes(self, now_ns: int) -> None:
+        """Report the episodes whose fault has stayed away for `EPISODE_GAP_S`."""
+        gap_ns = int(EPISODE_GAP_S * 1e9)
+        for key, episode in list(self._episodes.items()):
+            if episode.cleared_ns is None or now_ns - episode.cleared_ns < gap_ns:
+                continue
+            del self._episodes[key]
+            if self.on_fault is not None:
+                length_s = (episode.cleared_ns - episode.start_ns) * 1e-9
+                times = f", {episode.times} times" if episode.times > 1 else ""
+                self.on_fault(f"{episode.text} (for {length_s:.2f} s{times})", False)
 
     def missing_bridges(self) -> list[str]:
         """A fault text for each bridge whose liveliness token is absent (valve, mocap)."""

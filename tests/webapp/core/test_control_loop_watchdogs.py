@@ -26,7 +26,13 @@ from hw.messages import (
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
-from webapp.core.control_loop import STEP_FAILED, ControlLoop, LoopStats, next_tick_after
+from webapp.core.control_loop import (
+    EPISODE_GAP_S,
+    STEP_FAILED,
+    ControlLoop,
+    LoopStats,
+    next_tick_after,
+)
 from webapp.core.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
@@ -434,11 +440,30 @@ def test_faults_name_the_bridge_that_is_not_connected(stepper: Stepper) -> None:
     stepper.link.mocap_alive = stepper.link.valves_alive = True
     stepper.tick(n=5)
     assert stepper.loop.faults == []
-    assert events[:2] == [
-        ("mocap bridge not connected", True),
-        ("valve bridge not connected", True),
+    assert events == [("mocap bridge not connected", True), ("valve bridge not connected", True)]
+    stepper.tick(n=round(EPISODE_GAP_S / 0.005) + 1)  # the episodes end a gap later
+    assert sorted(text.split(" (for ")[0] for text, raised in events[2:] if not raised) == [
+        "mocap bridge not connected",
+        "valve bridge not connected",
     ]
-    assert sorted(events[2:]) == [
-        ("mocap bridge not connected", False),
-        ("valve bridge not connected", False),
-    ]
+
+
+def test_a_flickering_hold_is_one_episode_with_two_events(stepper: Stepper) -> None:
+    """Stale mocap coming and going ten times within a second: one event when the holds
+    begin, one when they have stayed away for EPISODE_GAP_S, with the count and length; the
+    transition log keeps every one."""
+    events: list[tuple[str, bool]] = []
+    stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
+    for _ in range(10):
+        stepper.tick(frame=False, n=5)  # 25 ms without a frame: holding
+        stepper.tick(n=2)
+    assert [raised for _, raised in events] == [True]
+    assert events[0][0].startswith("mocap stale") and events[0][0].endswith("holding pressures")
+    assert len(stepper.loop.fault_log) == 20
+    stepper.tick(n=round(EPISODE_GAP_S / 0.005) - 2)
+    assert len(events) == 1  # not yet a whole gap since the last hold
+    stepper.tick(n=3)
+    (text, raised) = events[1]
+    assert not raised and text.startswith(events[0][0]) and text.endswith(", 10 times)")
+    length_s = float(text.split("(for ")[1].split(" s")[0])
+    assert 0.3 < length_s < 0.4  # from the first hold to the end of the last
