@@ -183,14 +183,57 @@ def validate_valve_state(state: ValveState, n_channels: int) -> None:
 def validate_mocap_frame(frame: MocapFrame) -> None:
     """Raise MessageError unless `frame` is well-formed (3-vectors, unit quaternions if valid)."""
     t = "mocap/frame"
-    _check_int(t, "seq", frame.seq)
-    _check_int(t, "t_ns", frame.t_ns)
-    for name in ("source_frame", "source_t_us"):
-        if getattr(frame, name) is not None:
-            _check_int(t, name, getattr(frame, name))
-    _check_type(t, "bodies", frame.bodies, list)
+    for name, value in (("seq", frame.seq), ("t_ns", frame.t_ns)):
+        if not (type(value) is int and 0 <= value <= _INT64_MAX):
+            _check_int(t, name, value)
+    for name, value in (("source_frame", frame.source_frame), ("source_t_us", frame.source_t_us)):
+        if value is not None and not (type(value) is int and 0 <= value <= _INT64_MAX):
+            _check_int(t, name, value)
+    if type(frame.bodies) is not list:
+        _check_type(t, "bodies", frame.bodies, list)
     seen: set[str] = set()
-    for i, body in enumerate(frame.bodies):
+    inf = math.inf
+    for body in frame.bodies:
+        # The common case checked inline (frames arrive at up to 500 Hz; a generator per
+        # field costs more than the rest): anything unusual goes through the field-by-field
+        # checks, which name what is wrong.
+        try:
+            if type(body) is not MocapBody or type(body.position_m) is not list:
+                raise ValueError
+            px, py, pz = body.position_m
+            w, x, y, z = body.wxyz
+        except (ValueError, TypeError):
+            _check_bodies(t, frame.bodies)
+            return
+        name = body.name
+        if not (
+            type(name) is str
+            and name
+            and name not in seen
+            and type(body.valid) is bool
+            and type(body.wxyz) is list
+            and type(px) is float
+            and type(py) is float
+            and type(pz) is float
+            and type(w) is float
+            and type(x) is float
+            and type(y) is float
+            and type(z) is float
+            and -inf < px + py + pz + w + x + y + z < inf  # NaN and ±inf fail
+            and (
+                not body.valid
+                or abs(math.sqrt(w * w + x * x + y * y + z * z) - 1.0) <= WXYZ_NORM_TOL
+            )
+        ):
+            _check_bodies(t, frame.bodies)
+            return
+        seen.add(name)
+
+
+def _check_bodies(t: str, bodies: list[MocapBody]) -> None:
+    """The bodies of a frame, field by field; raises MessageError naming the first bad one."""
+    seen: set[str] = set()
+    for i, body in enumerate(bodies):
         f = f"bodies[{i}]"
         _check_type(t, f, body, MocapBody)
         _check_type(t, f"{f}.name", body.name, str)

@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import os
 import signal
 import socket
 import sqlite3
 import subprocess
-import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -26,11 +24,10 @@ import uvicorn
 from control.description import RobotDescription
 from hw.session import SessionError
 from webapp.core.access import is_loopback
+from webapp.core.bridges import describe_bridges, start_bridges, stop_children
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import TaskRunner
 from webapp.core.task_store import TaskStore
-
-CHILD_STOP_S = 3.0
 
 
 class _Server(uvicorn.Server):
@@ -39,34 +36,6 @@ class _Server(uvicorn.Server):
     @contextlib.contextmanager
     def capture_signals(self) -> Any:
         yield
-
-
-def start_sim_bridge(settings: ServeSettings) -> subprocess.Popen[bytes]:
-    """`sopra bridge sim` connected to the server's first listen endpoint; it ends
-    when this process ends, even by kill -9 (`webapp.core.lifetime`). Linux signals the child when
-    the *thread* that started it ends: call this from the thread that serves to the end."""
-    listen = settings.zenoh_listen[0] if settings.zenoh_listen else None
-    if listen is None:
-        raise ValueError("the simulated bridge needs the server to listen (--zenoh-listen)")
-    endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
-    cmd = [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", settings.robot]
-    cmd += ["--zenoh-connect", endpoint]
-    if sys.platform.startswith("linux"):  # PR_SET_PDEATHSIG; elsewhere SIGTERM stops it
-        cmd += ["--parent-pid", str(os.getpid())]
-    if settings.config_path is not None:
-        cmd += ["--config", str(settings.config_path)]
-    return subprocess.Popen(cmd)
-
-
-def stop_child(proc: subprocess.Popen[bytes] | None) -> None:
-    if proc is None or proc.poll() is not None:
-        return
-    proc.terminate()
-    try:
-        proc.wait(CHILD_STOP_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(CHILD_STOP_S)
 
 
 class ServeError(RuntimeError):
@@ -126,7 +95,7 @@ async def serve(
     runner = TaskRunner(runtime, store)
     runtime.tasks = runner
     viewer: Viewer | None = None
-    child: subprocess.Popen[bytes] | None = None
+    children: list[subprocess.Popen[bytes]] = []
     runner_task: asyncio.Task[None] | None = None
     api_task: asyncio.Task[None] | None = None
     server: _Server | None = None
@@ -134,7 +103,7 @@ async def serve(
     try:
         # Everything slow to set up comes before the control loop starts, so the loop's
         # commands never pause long enough for the bridge's watchdog to vent.
-        viewer = Viewer(runtime, host=settings.host, port=settings.viser_port)
+        viewer = Viewer(runtime, settings.host, settings.viser_port, settings.viewer_rate_hz)
         viewer.start()
         app = create_app(runtime, runner)
         try:
@@ -145,7 +114,7 @@ async def serve(
                 "--zenoh-listen."
             ) from None
         runner_task = asyncio.create_task(runner.run(), name="task-runner")
-        child = start_sim_bridge(settings) if settings.sim else None
+        children = start_bridges(settings)
         server = _Server(
             uvicorn.Config(
                 app, host=settings.host, port=settings.api_port, log_level="warning", lifespan="on"
@@ -157,8 +126,7 @@ async def serve(
         if api_task.done():
             raise ServeError(f"the API server did not start on port {settings.api_port}")
         host = "localhost" if settings.host in ("127.0.0.1", "0.0.0.0", "::") else settings.host
-        plant = "simulated plant" if child else "real bridges"
-        say(f"sopra serve: robot {settings.robot}, {plant}")
+        say(f"sopra serve: robot {settings.robot}, {describe_bridges(settings.bridges)}")
         say(f"  3D view   http://{host}:{viewer.port}/")
         say(f"  API       http://{host}:{settings.api_port}/   (docs: /docs)")
         say(f"  Zenoh     listening on {', '.join(settings.zenoh_listen) or 'nothing'}")
@@ -185,7 +153,7 @@ async def serve(
         await runtime.stop()
         await loop.run_in_executor(None, runtime.recorder.close)
         store.close()
-        await loop.run_in_executor(None, stop_child, child)
+        await loop.run_in_executor(None, stop_children, children)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
     say("sopra serve: stopped")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -49,7 +50,7 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api")
+PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "festo")
 """What `sopra bench --only` can pick."""
 
 
@@ -103,6 +104,12 @@ def run_bench(
         api = bench_api_state(loop_seconds, realtime=realtime)
         out["api_state_rps"] = api["rps"]
         out["api_state"] = api
+    if "festo" in only:
+        from webapp.bench.festo_cycle import bench_festo_cycle
+
+        say("Festo bridge cycle (FC16 + FC03) beside bare pymodbus, then 5 s at 200 Hz…")
+        festo = bench_festo_cycle()
+        out["festo_cycle_us"] = dataclasses.asdict(festo)
     return out
 
 
@@ -178,6 +185,10 @@ def format_report(result: dict[str, Any]) -> str:
             f"  start-up: landing page and 3D view answer {api['startup_page_s']:.2f} s after "
             f"`sopra serve` starts, the arm is held at {api['startup_arm_holding_s']:.2f} s"
         )
+    if "festo_cycle_us" in result:
+        from webapp.bench.festo_cycle import FestoCycleBench
+
+        out(FestoCycleBench(**result["festo_cycle_us"]).format_report())
     if "loop" in result:
         for key in ("loop", "loop_1khz"):
             lp = result[key]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from webapp.bench.suite import PARTS
 from webapp.cli.common import UsageError, add_common, add_realtime_flag, stderr
 
 
@@ -64,7 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--only",
         action="append",
-        choices=["model", "fk", "plant", "zenoh", "control", "loop", "api"],
+        choices=list(PARTS),
         help="run only these parts (repeatable; default all)",
     )
     add_realtime_flag(p)

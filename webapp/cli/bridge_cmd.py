@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 from hw.session import DEFAULT_ENDPOINT
+from webapp.cli import bridge_emulate, bridge_festo, bridge_qualisys
 from webapp.cli.common import (
     UsageError,
     add_common,
+    add_parent_pid_flag,
+    add_plant_flags,
     add_zenoh_flags,
+    end_with_parent,
+    plant_config,
     robot_keys,
     stderr,
     zenoh_settings,
@@ -21,36 +25,12 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
 
     from control.description import load_description
     from hw.sim.bridge import BridgeSettings, SimBridge
-    from hw.sim.config import PlantConfig
 
-    if args.parent_pid is not None:
-        from webapp.core.lifetime import end_with_parent
-
-        try:
-            # SIGKILL, not SIGTERM: a Python handler runs only between bytecodes, and the
-            # main thread may be inside a blocking native call (a Zenoh open toward the dead
-            # server) for long. Orphaned, the plant has nothing to serve or vent.
-            if not end_with_parent(args.parent_pid, signal.SIGKILL):
-                stderr(f"sopra bridge sim: parent {args.parent_pid} is gone; not starting")
-                return 1
-        except OSError as exc:
-            raise UsageError(f"--parent-pid: {exc}") from None
+    if not end_with_parent(args, "sopra bridge sim"):
+        return 1
     description = load_description(args.config)
     try:
-        base = PlantConfig.exact() if args.exact else PlantConfig()
-        plant = dataclasses.replace(
-            base,
-            **{
-                name: value
-                for name, value in (
-                    ("mocap_position_noise_m", args.mocap_noise_m),
-                    ("mocap_latency_s", args.mocap_latency_s),
-                    ("mocap_drop_rate", args.mocap_drop_rate),
-                    ("payload_kg", args.payload_kg),
-                )
-                if value is not None
-            },
-        )
+        plant = plant_config(args)
         settings = BridgeSettings(
             mocap_rate_hz=args.mocap_rate,
             valve_rate_hz=args.valve_rate,
@@ -94,21 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--valve-timeout", type=float, default=0.1, metavar="S", help="watchdog (default 0.1 s)"
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument(
-        "--parent-pid",
-        type=int,
-        default=None,
-        metavar="PID",
-        help="stop when process PID (our parent) ends, even by kill -9 (Linux; sopra serve "
-        "passes its own)",
-    )
-    p.add_argument(
-        "--exact", action="store_true", help="no mismatch, friction or noise (plant = model)"
-    )
-    p.add_argument("--mocap-noise-m", type=float, default=None, metavar="M", help="position σ")
-    p.add_argument("--mocap-latency-s", type=float, default=None, metavar="S")
-    p.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
-    p.add_argument("--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip")
+    add_parent_pid_flag(p)
+    add_plant_flags(p)
     p.add_argument(
         "--fault-injection",
         action="store_true",
@@ -116,3 +83,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         "frames (hw/sim/faults.py)",
     )
     p.set_defaults(func=cmd_bridge_sim)
+    bridge_festo.register(bridge_sub)
+    bridge_qualisys.register(bridge_sub)
+    bridge_emulate.register(bridge_sub)

@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from control.description import DEFAULT_DESCRIPTION_PATH
 from hw.keys import DEFAULT_ROBOT, Keys
 from hw.session import ZenohSettings
+
+if TYPE_CHECKING:
+    from hw.sim.config import PlantConfig
 
 
 class UsageError(ValueError):
@@ -87,3 +93,64 @@ def robot_keys(args: argparse.Namespace) -> Keys:
         return Keys(args.robot)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+
+
+def add_parent_pid_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--parent-pid",
+        type=int,
+        default=None,
+        metavar="PID",
+        help="stop when process PID (our parent) ends, even by kill -9 (Linux; sopra serve "
+        "passes its own)",
+    )
+
+
+def end_with_parent(
+    args: argparse.Namespace, prog: str, sig: signal.Signals = signal.SIGKILL
+) -> bool:
+    """Arrange to get `sig` when `--parent-pid` ends; False (say why) when it is already gone.
+
+    SIGKILL for a process with nothing to make safe (a simulator), SIGTERM for one that must
+    write its safe state first (a real valve bridge's zeros)."""
+    if args.parent_pid is None:
+        return True
+    from webapp.core.lifetime import end_with_parent as arrange
+
+    try:
+        # SIGKILL where it may: a Python handler runs only between bytecodes, and the main
+        # thread may be inside a blocking native call (a Zenoh open toward the dead server)
+        # for long.
+        if arrange(args.parent_pid, sig):
+            return True
+    except OSError as exc:
+        raise UsageError(f"--parent-pid: {exc}") from None
+    stderr(f"{prog}: parent {args.parent_pid} is gone; not starting")
+    return False
+
+
+def add_plant_flags(parser: argparse.ArgumentParser) -> None:
+    """The simulated plant's mismatch and noise overrides (`sopra bridge sim`, `… emulate`)."""
+    parser.add_argument(
+        "--exact", action="store_true", help="no mismatch, friction or noise (plant = model)"
+    )
+    parser.add_argument("--mocap-noise-m", type=float, default=None, metavar="M", help="position σ")
+    parser.add_argument("--mocap-latency-s", type=float, default=None, metavar="S")
+    parser.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
+    parser.add_argument(
+        "--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip"
+    )
+
+
+def plant_config(args: argparse.Namespace) -> PlantConfig:
+    """The plant's configuration from `add_plant_flags`' flags (ValueError when wrong)."""
+    from hw.sim.config import PlantConfig
+
+    base = PlantConfig.exact() if args.exact else PlantConfig()
+    overrides = {
+        "mocap_position_noise_m": args.mocap_noise_m,
+        "mocap_latency_s": args.mocap_latency_s,
+        "mocap_drop_rate": args.mocap_drop_rate,
+        "payload_kg": args.payload_kg,
+    }
+    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})

@@ -14,15 +14,18 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
     from webapp.experiments.tracking import format_report, run_tracking
 
     description = load_description(args.config)
+    if args.through_zenoh and args.through_hardware:
+        raise UsageError("--through-zenoh and --through-hardware exclude each other")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
     result = run_tracking(
         description,
-        through_zenoh=args.through_zenoh,
+        path="hardware" if args.through_hardware else "zenoh" if args.through_zenoh else "lockstep",
         shapes=args.shape or None,
         out_dir=args.out,
         progress=stderr,
         config_path=str(args.config) if args.config else None,
+        locked=not args.no_locked,
     )
     print(json.dumps(result) if args.json else format_report(result))
     return 0
@@ -108,7 +111,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run through `sopra bridge sim` in real time instead of lockstep in one process",
     )
     p.add_argument(
+        "--through-hardware",
+        action="store_true",
+        help="run through the real bridges against the hardware emulator in real time "
+        "(sopra bridge festo → Modbus TCP → emulated terminal and plant → QTM RT → sopra "
+        "bridge qualisys)",
+    )
+    p.add_argument(
         "--shape", action="append", choices=["helix", "circle", "line"], help="only these shapes"
+    )
+    p.add_argument(
+        "--no-locked", action="store_true", help="skip the runs with the prismatic joint locked"
     )
     p.set_defaults(func=cmd_experiment_tracking)
 

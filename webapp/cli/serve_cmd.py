@@ -17,6 +17,17 @@ from webapp.cli.common import (
 )
 
 
+def bridges_of(args: argparse.Namespace) -> tuple[str, ...]:
+    """The bridge set of `--bridges` / `--no-sim` (ServeSettings checks it)."""
+    if args.no_sim and args.bridges not in (None, "none"):
+        raise UsageError(f"--no-sim and --bridges {args.bridges} contradict each other")
+    if args.no_sim or args.bridges == "none":
+        return ()
+    if args.bridges is None:
+        return ("sim",)
+    return tuple(part.strip() for part in args.bridges.split(","))
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvloop
 
@@ -24,6 +35,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from webapp.core.access import check_origin, operator_token
     from webapp.core.runtime import ServeSettings
     from webapp.serve import ServeError, serve
+    from webapp.viewer.redraw import check_rate_hz as check_viewer_rate_hz
 
     description = load_description(args.config)
     zenoh = zenoh_settings(args)
@@ -37,8 +49,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
             viser_port=args.viser_port,
             zenoh_listen=zenoh.listen,
             zenoh_connect=zenoh.connect,
-            sim=not args.no_sim,
+            bridges=bridges_of(args),
             rate_hz=args.rate,
+            viewer_rate_hz=check_viewer_rate_hz(args.viewer_rate),
             realtime=not args.no_realtime,
             robot=args.robot,
             config_path=args.config,
@@ -77,8 +90,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--api-port", type=int, default=8000, metavar="PORT", help="default 8000")
     p.add_argument("--viser-port", type=int, default=8080, metavar="PORT", help="default 8080")
-    p.add_argument("--no-sim", action="store_true", help="use real bridges, start no simulator")
+    p.add_argument(
+        "--bridges",
+        default=None,
+        metavar="SET",
+        help="bridge processes to start beside the server: sim (the simulated plant, default), "
+        "emulate (the plant behind emulated Modbus and QTM RT, with both real bridges), "
+        "festo,qualisys (the real hardware, settings from [bridge.*] of the description), "
+        "festo or qualisys alone, or none",
+    )
+    p.add_argument(
+        "--no-sim", action="store_true", help="start no bridge (the same as --bridges none)"
+    )
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
+    p.add_argument("--viewer-rate", type=float, default=30.0, metavar="HZ", help="3D view fps (30)")
     add_realtime_flag(p)
     p.add_argument(
         "--token",

@@ -48,6 +48,18 @@ ARM_BODIES = {"mount", "stage", "tip"}
 VALVES_LOST = "valve bridge lost: vented, latched until POST /api/reset"
 
 
+BRIDGE_SETS: tuple[tuple[str, ...], ...] = (
+    ("sim",),
+    ("emulate",),
+    ("festo", "qualisys"),
+    ("festo",),
+    ("qualisys",),
+    (),
+)
+"""What `sopra serve --bridges` may start: the simulator, the hardware emulator with both real
+bridges, the real bridges (both or one), or nothing (bridges started elsewhere)."""
+
+
 @dataclass(frozen=True)
 class ServeSettings:
     """Everything `sopra serve` is configured with."""
@@ -57,7 +69,8 @@ class ServeSettings:
     viser_port: int = 8080
     zenoh_listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     zenoh_connect: tuple[str, ...] = ()
-    sim: bool = True
+    bridges: tuple[str, ...] = ("sim",)
+    """Bridge processes `sopra serve` starts as children (`BRIDGE_SETS`); () for none."""
     rate_hz: float = 200.0
     realtime: bool = True
     """The control thread asks for SCHED_FIFO (see `webapp.core.scheduling`)."""
@@ -67,6 +80,8 @@ class ServeSettings:
     token: str | None = None
     """Operator token of mutating requests (None: none needed; see `webapp.core.access`)."""
     workspace_samples: int = 20000
+    viewer_rate_hz: float = 30.0
+    """Most redraws per second of the 3D view [Hz], in [1, 240] (`webapp.viewer.redraw`)."""
     cors_origins: tuple[str, ...] = ()
     """Browser origins allowed to call the API cross-origin (none: no CORS headers)."""
     lease_s: float = LEASE_S
@@ -75,6 +90,9 @@ class ServeSettings:
     """A lease taken by a command alone lapses this long after it [s]."""
 
     def __post_init__(self) -> None:
+        if self.bridges not in BRIDGE_SETS:
+            sets = ", ".join(",".join(b) or "none" for b in BRIDGE_SETS)
+            raise ValueError(f"--bridges must be one of {sets}, got {','.join(self.bridges)}")
         check_rate_hz(self.rate_hz)
         validate_robot_id(self.robot)
         for name in ("api_port", "viser_port"):

@@ -5,7 +5,8 @@ Lockstep (default): controller and plant in one process, deterministic; the tip 
 distance from the reference to the plant's true tip at each control step. Through Zenoh:
 the served data path (`ControlLoop` ↔ `sopra bridge sim`) in real time; the plant's true
 tip is not on the wire, so the error is taken from mocap frames (their noise included),
-against the reference at each frame's capture time.
+against the reference at each frame's capture time. Through the hardware: the same, with
+the real bridges and the emulated terminal and QTM between the loop and the plant.
 
 Each run moves the tip to the trajectory's start first and lets it settle (not scored).
 Without the prismatic joint, it is locked at the extension it had at that start.
@@ -15,9 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import os
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,11 +32,14 @@ from control.description import RobotDescription
 from control.estimator import Estimator
 from control.model import Robot
 from control.trajectories import PAPER_MEAN_ERROR_M, PAPER_SHAPES, PointToPoint, Trajectory
+from hw.frames import in_mount_frame
 from hw.keys import Keys
 from hw.link import Link
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
+from webapp.core.bridges import bridge_commands, stop_children
 from webapp.core.control_loop import ControlLoop
+from webapp.core.runtime import ServeSettings
 from webapp.experiments.lockstep import Lockstep, Log
 
 Array = NDArray[np.float64]
@@ -83,17 +87,29 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _run_zenoh_async(
+PATHS = {
+    "lockstep": "lockstep in one process, error from the plant's true tip",
+    "zenoh": "through Zenoh (sopra bridge sim), error from mocap",
+    "hardware": "through the real bridges (sopra bridge festo → Modbus TCP → emulated terminal "
+    "and plant → QTM RT → sopra bridge qualisys), error from mocap",
+}
+"""The data paths a run can take, and how the report names them."""
+
+
+async def _run_live_async(
     description: RobotDescription,
     shapes: list[str],
     prismatic: bool,
     progress: Progress,
     config_path: str | None,
+    bridges: tuple[str, ...],
 ) -> dict[str, tuple[Trajectory, Log]]:
+    """Each shape in real time through the served loop and the bridge processes `bridges`
+    (as `sopra serve --bridges` starts them); the tip from mocap, in the mount frame."""
     loop = asyncio.get_running_loop()
     robot = Robot(description)
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    keys = Keys("tracking")
+    keys = Keys(f"tracking{os.getpid()}")
     frames: list[Any] = []
     link = Link(
         ZenohSettings(listen=(endpoint,)),
@@ -103,19 +119,24 @@ async def _run_zenoh_async(
         on_mocap=lambda f, _t: frames.append(f),
     )
     link.start()
-    cmd = [sys.executable, "-m", "webapp.cli", "bridge", "sim", "--robot", keys.robot]
-    cmd += ["--zenoh-connect", endpoint]
-    if config_path:
-        cmd += ["--config", config_path]
-    bridge = subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+    settings = ServeSettings(
+        zenoh_listen=(endpoint,),
+        robot=keys.robot,
+        bridges=bridges,
+        config_path=Path(config_path) if config_path else None,
+    )
+    children = [
+        subprocess.Popen(cmd, stderr=subprocess.DEVNULL)
+        for cmd in bridge_commands(settings, os.getpid())
+    ]
     out: dict[str, tuple[Trajectory, Log]] = {}
     try:
         control = ControlLoop(Controller(robot), Estimator(description), link)
         task = asyncio.create_task(control.run())
         t_wait = time.monotonic()
         while control.estimator.estimate is None:
-            if time.monotonic() - t_wait > 20 or bridge.poll() is not None:
-                raise RuntimeError("the simulated bridge sent no mocap frames")
+            if time.monotonic() - t_wait > 30 or any(c.poll() is not None for c in children):
+                raise RuntimeError(f"the bridges ({', '.join(bridges)}) sent no mocap frames")
             await asyncio.sleep(0.05)
         for name in shapes:
             traj = PAPER_SHAPES[name]()
@@ -131,7 +152,7 @@ async def _run_zenoh_async(
             control.play(traj)
             await asyncio.sleep(traj.duration_s)
             log = Log()
-            for f in frames:
+            for f in map(in_mount_frame, frames):
                 t = (f.t_ns - t0_wall) * 1e-9
                 if not 0.0 <= t <= traj.duration_s:
                     continue
@@ -143,11 +164,7 @@ async def _run_zenoh_async(
         control.stop()
         await task
     finally:
-        bridge.terminate()
-        try:
-            bridge.wait(5)
-        except subprocess.TimeoutExpired:
-            bridge.kill()
+        stop_children(children)
         link.close()
     return out
 
@@ -165,28 +182,33 @@ async def _move(control: ControlLoop, target: Array, settle_s: float = 1.0) -> N
 def run_tracking(
     description: RobotDescription,
     *,
-    through_zenoh: bool = False,
+    path: str = "lockstep",
     shapes: list[str] | None = None,
+    locked: bool = True,
     out_dir: Path | None = None,
     progress: Progress = lambda _m: None,
     config_path: str | None = None,
 ) -> dict[str, Any]:
-    """All shapes with and without the prismatic joint; the JSON document of the command."""
+    """All shapes with the prismatic joint and (`locked`) without it, along `path` (`PATHS`);
+    the JSON document of the command."""
+    if path not in PATHS:
+        raise ValueError(f"path must be one of {', '.join(PATHS)}, got {path!r}")
     shapes = shapes or list(PAPER_SHAPES)
     plant = PlantConfig()
     result: dict[str, Any] = {
         "simulation": True,
-        "mode": "through Zenoh (sopra bridge sim), error from mocap"
-        if through_zenoh
-        else "lockstep in one process, error from the plant's true tip",
+        "path": path,
+        "mode": PATHS[path],
+        "plant_model": "pcc",
         "plant": dataclasses.asdict(plant),
         "without_prismatic": {},
     }
-    for prismatic in (True, False):
+    for prismatic in (True, False) if locked else (True,):
         progress("with the prismatic joint:" if prismatic else "prismatic joint locked:")
-        if through_zenoh:
+        if path != "lockstep":
+            bridges = ("sim",) if path == "zenoh" else ("emulate",)
             runs = asyncio.run(
-                _run_zenoh_async(description, shapes, prismatic, progress, config_path)
+                _run_live_async(description, shapes, prismatic, progress, config_path, bridges)
             )
         else:
             runs = run_lockstep(description, shapes, prismatic, plant, progress)
