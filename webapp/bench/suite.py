@@ -50,7 +50,7 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "festo")
+PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "festo", "qualisys")
 """What `sopra bench --only` can pick."""
 
 
@@ -110,6 +110,11 @@ def run_bench(
         say("Festo bridge cycle (FC16 + FC03) beside bare pymodbus, then 5 s at 200 Hz…")
         festo = bench_festo_cycle()
         out["festo_cycle_us"] = dataclasses.asdict(festo)
+    if "qualisys" in only:
+        from webapp.bench.qualisys_frame import bench_qualisys_frame
+
+        say("Qualisys frame: QTM packet → mocap/frame beside bare qtm-rt decoding (20000 each)…")
+        out["qualisys_frame_us"] = dataclasses.asdict(bench_qualisys_frame())
     return out
 
 
@@ -189,6 +194,10 @@ def format_report(result: dict[str, Any]) -> str:
         from webapp.bench.festo_cycle import FestoCycleBench
 
         out(FestoCycleBench(**result["festo_cycle_us"]).format_report())
+    if "qualisys_frame_us" in result:
+        from webapp.bench.qualisys_frame import QualisysFrameBench
+
+        out(QualisysFrameBench(**result["qualisys_frame_us"]).format_report())
     if "loop" in result:
         for key in ("loop", "loop_1khz"):
             lp = result[key]
