@@ -3,7 +3,8 @@ little-endian port), written from the protocol and checked against the qtm-rt cl
 
 Packets are `<II` (size including these 8 bytes, type) + payload; commands, XML and errors
 are NUL-terminated text, an event is one byte, a data packet is `<qII` (timestamp [µs],
-frame number, component count) + components. See docs/hardware.md.
+frame number, component count) + components; `hw.sim.qtm_packets` writes them. See
+docs/hardware.md.
 
 The owner feeds frames: `publish(bodies)` on the server's loop (`publish_threadsafe` from
 any thread), or a `frame_source` the server polls at `rate_hz`. Bodies are matched by name
@@ -18,19 +19,28 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import re
-import struct
 import time
-import xml.etree.ElementTree as ET
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Final, NamedTuple
 
-import numpy as np
 from numpy.typing import ArrayLike
+
+from hw.sim.qtm_packets import (
+    COMPONENTS,
+    HEADER,
+    NAN12,
+    Event,
+    PacketType,
+    data_packet,
+    event_packet,
+    no_more_data_packet,
+    parameters_xml,
+    qtm_body_values,
+    text_packet,
+)
 
 _log = logging.getLogger(__name__)
 
@@ -38,41 +48,7 @@ GREETING: Final = "QTM RT Interface connected"
 QTM_VERSION: Final = "QTM Version is 2024.2 (build 12345, sopra-teleop emulator)"
 MAX_WRITE_BUFFER_BYTES: Final = 1 << 20
 """A client whose unsent data exceeds this misses frames (counted) instead of queueing them."""
-_HEADER: Final = struct.Struct("<II")
-_DATA_HEADER: Final = struct.Struct("<qII")
-_COMPONENT_6D: Final = struct.Struct("<ihh")
-_NAN12: Final = (math.nan,) * 12
 _VERSION = re.compile(r"^\d+\.\d+$")
-
-
-class PacketType(IntEnum):
-    """QTM RT packet types (the `type` of the `<II` header)."""
-
-    ERROR = 0
-    COMMAND = 1
-    XML = 2
-    DATA = 3
-    NO_MORE_DATA = 4
-    EVENT = 6
-
-
-class Event(IntEnum):
-    """QTM RT event numbers (one byte in an event packet)."""
-
-    CONNECTED = 1
-    CONNECTION_CLOSED = 2
-    CAPTURE_STARTED = 3
-    CAPTURE_STOPPED = 4
-    CALIBRATION_STARTED = 6
-    CALIBRATION_STOPPED = 7
-    RT_FROM_FILE_STARTED = 8
-    RT_FROM_FILE_STOPPED = 9
-    CAMERA_SETTINGS_CHANGED = 11
-    QTM_SHUTTING_DOWN = 12
-
-
-_COMPONENTS: Final = {"6d": 5, "6dres": 11}
-"""Streamable components → component type: 6D, and 6D with residual."""
 
 
 class BodyPose(NamedTuple):
@@ -87,89 +63,6 @@ class BodyPose(NamedTuple):
 
 FrameSource = Callable[[], Iterable[BodyPose] | None]
 """Called at `rate_hz`: this frame's bodies, or None when there is no frame (not measuring)."""
-
-
-def qtm_body_values(position_m: ArrayLike | None, R: ArrayLike | None = None) -> tuple[float, ...]:
-    """QTM's 12 floats of a body: position [mm] and the rotation column-major
-    (m[3c + r] = R[r][c]); all NaN for a lost body (position None or not finite)."""
-    if position_m is None:
-        return _NAN12
-    p_mm = np.asarray(position_m, dtype=float).reshape(3) * 1000.0
-    rot = np.eye(3) if R is None else np.asarray(R, dtype=float).reshape(3, 3)
-    values = (*p_mm.tolist(), *rot.flatten(order="F").tolist())
-    return values if all(map(math.isfinite, values)) else _NAN12
-
-
-def text_packet(kind: PacketType, text: str) -> bytes:
-    """A command, XML or error packet: the text, NUL-terminated."""
-    payload = text.encode() + b"\0"
-    return _HEADER.pack(_HEADER.size + len(payload), int(kind)) + payload
-
-
-def event_packet(event: int) -> bytes:
-    """An event packet (one byte: the event number)."""
-    return _HEADER.pack(_HEADER.size + 1, int(PacketType.EVENT)) + bytes([int(event)])
-
-
-def no_more_data_packet() -> bytes:
-    """QTM's answer to a frame request when it is not measuring."""
-    return _HEADER.pack(_HEADER.size, int(PacketType.NO_MORE_DATA))
-
-
-def data_packet(
-    timestamp_us: int,
-    frame_number: int,
-    bodies: Sequence[Sequence[float]],
-    components: Sequence[str] = ("6d",),
-    *,
-    drop_rate: int = 0,
-    out_of_sync_rate: int = 0,
-) -> bytes:
-    """A data packet of 6D components: `bodies` are 12 floats each (`qtm_body_values`);
-    "6dres" adds a residual per body (0 mm, NaN for a lost body)."""
-    n = len(bodies)
-    flat = [v for body in bodies for v in body]
-    parts = []
-    for name in components:
-        kind = _COMPONENTS[name]
-        head = _COMPONENT_6D.pack(n, drop_rate, out_of_sync_rate)
-        if kind == 5:
-            block = struct.pack(f"<{12 * n}f", *flat)
-        else:
-            with_res = []
-            for body in bodies:
-                with_res.extend(body)
-                with_res.append(body[0] * 0.0)  # 0 mm, NaN when the body is lost
-            block = struct.pack(f"<{13 * n}f", *with_res)
-        parts.append(_HEADER.pack(_HEADER.size + len(head) + len(block), kind) + head + block)
-    payload = _DATA_HEADER.pack(timestamp_us, frame_number, len(parts)) + b"".join(parts)
-    return _HEADER.pack(_HEADER.size + len(payload), int(PacketType.DATA)) + payload
-
-
-def parameters_xml(version: str, bodies: Sequence[str], frequency_hz: float) -> str:
-    """QTM's answer to `getparameters 6d` (and `general`) in protocol `version`'s layout."""
-    root = ET.Element(f"QTM_Parameters_Ver_{version}")
-    general = ET.SubElement(root, "General")
-    ET.SubElement(general, "Frequency").text = f"{frequency_hz:g}"
-    ET.SubElement(general, "Capture_Time").text = "1000"
-    six_d = ET.SubElement(root, "The_6D")
-    ET.SubElement(six_d, "Bodies").text = str(len(bodies))
-    for name in bodies:
-        body = ET.SubElement(six_d, "Body")
-        ET.SubElement(body, "Name").text = name
-        ET.SubElement(body, "Enabled").text = "true"
-        ET.SubElement(body, "Color", R="255", G="0", B="0")
-        ET.SubElement(body, "MaximumResidual").text = "10"
-        ET.SubElement(body, "MinimumMarkersInBody").text = "3"
-        ET.SubElement(body, "BoneLengthTolerance").text = "5"
-        ET.SubElement(body, "Filter", Preset="No filter")
-        ET.SubElement(body, "Points")
-        ET.SubElement(body, "Data_origin").text = "0"
-        ET.SubElement(body, "Data_orientation").text = "0"
-    euler = ET.SubElement(six_d, "Euler")
-    for tag, axis in (("First", "X"), ("Second", "Y"), ("Third", "Z")):
-        ET.SubElement(euler, tag).text = axis
-    return ET.tostring(root, encoding="unicode")
 
 
 @dataclass
@@ -200,7 +93,7 @@ def _parse_stream(args: list[str]) -> _Stream:
     rate, *components = (a.lower() for a in args)
     stream = _Stream(components=tuple(components))
     for name in components:
-        if name not in _COMPONENTS:
+        if name not in COMPONENTS:
             raise ValueError(f"Parse error: component {name!r} is not emulated (6d, 6dres)")
     try:
         if rate == "allframes":
@@ -254,9 +147,9 @@ class _Client(asyncio.Protocol):
 
     def data_received(self, data: bytes) -> None:
         self._buffer += data
-        while len(self._buffer) >= _HEADER.size:
-            size, kind = _HEADER.unpack_from(self._buffer)
-            if size < _HEADER.size:
+        while len(self._buffer) >= HEADER.size:
+            size, kind = HEADER.unpack_from(self._buffer)
+            if size < HEADER.size:
                 _log.warning("client sent a packet of size %d: closing it", size)
                 if self.transport is not None:
                     self.transport.close()
@@ -264,7 +157,7 @@ class _Client(asyncio.Protocol):
                 return
             if len(self._buffer) < size:
                 return
-            payload, self._buffer = self._buffer[_HEADER.size : size], self._buffer[size:]
+            payload, self._buffer = self._buffer[HEADER.size : size], self._buffer[size:]
             text = payload.rstrip(b"\0").decode(errors="replace")
             if not self.server.answering:
                 self.server.commands.append(text)
@@ -430,7 +323,7 @@ class QtmServer:
             pose = body if isinstance(body, BodyPose) else BodyPose(*body)
             given[pose.name] = pose
         values = [
-            qtm_body_values(given[n].position_m, given[n].R) if n in given else _NAN12
+            qtm_body_values(given[n].position_m, given[n].R) if n in given else NAN12
             for n in self._bodies
         ]
         self.frame_number = (self.frame_number + 1) & 0xFFFFFFFF
@@ -526,7 +419,7 @@ class QtmServer:
                 client.send(no_more_data_packet())  # the answer; frames follow a new capture
         elif verb == "getcurrentframe":
             components = [a.lower() for a in args]
-            if not components or any(c not in _COMPONENTS for c in components):
+            if not components or any(c not in COMPONENTS for c in components):
                 client.send(text_packet(PacketType.ERROR, "Parse error: components 6d, 6dres"))
             elif self._last is None or not self.measuring:
                 client.send(no_more_data_packet())

@@ -4,7 +4,7 @@ qtm-rt decoding of the same packet, in one run.
 Ours: the packet's bytes → `QRTPacket` (what qtm-rt's receiver builds before the bridge's
 on_packet) → `frame_from_packet` → `BridgeLink.publish_mocap_frame` (validate, encode, put),
 the bridge's own path (hw/qualisys/bridge.py). Baseline: `QRTPacket(bytes).get_6d()`, qtm-rt
-decoding the same bytes. The packet is the emulator's (hw/sim/qtm_server.py) for the arm's
+decoding the same bytes. The packet is the emulator's (hw/sim/qtm_packets.py) for the arm's
 four bodies at a random q. Samples alternate between the two so both see the same load; the
 link's peer is isolated (publishing to nobody, as the Festo bench). Beside: the conversion
 alone, the publish alone, and the whole path to a subscribing peer over loopback TCP, paced
@@ -28,7 +28,7 @@ from hw.keys import Keys
 from hw.link import BridgeLink
 from hw.qualisys.bridge import frame_from_packet
 from hw.session import ZenohSettings, open_session
-from hw.sim.qtm_server import data_packet, qtm_body_values
+from hw.sim.qtm_packets import data_packet, qtm_body_values
 
 ARM = ("mount", "stage", "seg1", "tip")
 

@@ -24,7 +24,8 @@ from hw.messages import MocapFrame, decode_mocap_frame
 from hw.qualisys.bridge import QualisysBridge
 from hw.qualisys.config import LAB_BODIES, QualisysSettings
 from hw.session import ZenohSettings, open_session
-from hw.sim.qtm_server import BodyPose, QtmServer, data_packet, qtm_body_values
+from hw.sim.qtm_packets import data_packet, qtm_body_values
+from hw.sim.qtm_server import BodyPose, QtmServer
 
 KEYS = Keys()
 DESCRIPTION = load_description()

@@ -32,7 +32,8 @@ from hw.qualisys.bridge import (
     wire_names_for,
     wxyz_from_qtm_rotation,
 )
-from hw.sim.qtm_server import BodyPose, data_packet, qtm_body_values
+from hw.sim.qtm_packets import data_packet, qtm_body_values
+from hw.sim.qtm_server import BodyPose
 
 KNOWN = [
     ("identity", np.eye(3), [1.0, 0.0, 0.0, 0.0]),

@@ -16,15 +16,8 @@ import pytest
 import qtm_rt
 from qtm_rt.packet import QRTEvent, QRTPacket
 
-from hw.sim.qtm_server import (
-    GREETING,
-    BodyPose,
-    Event,
-    QtmServer,
-    data_packet,
-    event_packet,
-    qtm_body_values,
-)
+from hw.sim.qtm_packets import Event, data_packet, event_packet, qtm_body_values
+from hw.sim.qtm_server import GREETING, BodyPose, QtmServer
 
 R_Z90 = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 

@@ -1,0 +1,236 @@
+"""The Festo bridge (hw/festo/bridge.py) refusing a wrong map, its dry run, and
+`sopra bridge festo` as a subprocess: signals and exit codes. The rig and the lab's settings
+are in sopra_festo_helpers.py; figures are printed (`pytest -s`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import io
+import logging
+import signal
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sopra_festo_helpers import (
+    BRIDGE_FESTO,
+    DESCRIPTION,
+    KEYS,
+    LAB,
+    N,
+    expected_registers,
+    rig,
+)
+from sopra_test_support import REPO, free_port
+
+from hw.festo.bridge import dry_run_terminal, run_bridge
+from hw.link import Link
+from hw.messages import ValveCommand
+from hw.session import ZenohSettings
+from hw.sim.festo_terminal import FestoTerminal
+
+# --- a wrong map ------------------------------------------------------------------------------
+
+
+WRONG = {
+    "outputs one-based": ({"out_address": 0}, "FC16", "wire address 2"),
+    "inputs past the map": ({"in_offset": 50}, "FC03", "wire address 45442"),
+}
+
+
+@pytest.mark.parametrize(("overrides", "fc", "where"), WRONG.values(), ids=WRONG.keys())
+def test_a_wrong_map_exits_2_naming_the_function_code_and_address(
+    overrides: dict[str, Any], fc: str, where: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Exception 2 from the terminal: exit 2, one line naming FC and wire address, no token."""
+
+    async def main() -> None:
+        async with rig(**overrides) as r:
+            assert await r.bridge_exit() == 2
+            assert not any(alive for alive, _ in r.alive)
+
+    with caplog.at_level(logging.ERROR, logger="hw.festo"):
+        asyncio.run(main())
+    lines = [rec.getMessage() for rec in caplog.records if "refused" in rec.getMessage()]
+    assert lines, caplog.text
+    print(f"\n{lines[0]}")
+    assert fc in lines[0] and where in lines[0] and "exception 2" in lines[0]
+    assert "\n" not in lines[0]
+
+
+def test_a_map_that_does_not_fit_the_description_exits_2(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """channel_valves with fewer valves than the description has channels: exit 2, named."""
+
+    async def main() -> int:
+        return await run_bridge(
+            dataclasses.replace(LAB, channel_valves=(0, 1, 2)),
+            ZenohSettings(),
+            KEYS,
+            description=DESCRIPTION,
+        )
+
+    with caplog.at_level(logging.ERROR, logger="hw.festo"):
+        assert asyncio.run(main()) == 2
+    assert "bridge.festo.channel_valves: need 8 valves" in caplog.text
+
+
+# --- dry run ----------------------------------------------------------------------------------
+
+
+def test_a_dry_run_reads_prints_the_map_and_writes_nothing() -> None:
+    """Dry run: FC03 only, never FC16; prints channel → valve → registers, limit, actual."""
+
+    async def main() -> None:
+        terminal = FestoTerminal(LAB)
+        await terminal.start()
+        terminal.set_actual_mbar([float(10 * v) for v in range(16)])
+        out = io.StringIO()
+        try:
+            settings = dataclasses.replace(LAB, port=terminal.port)
+            assert await dry_run_terminal(settings, DESCRIPTION, out) == 0
+            assert {r.function_code for r in terminal.requests} == {3}
+            assert not terminal.setpoints_mbar().any()
+        finally:
+            await terminal.stop()
+        text = out.getvalue()
+        print("\n" + text)
+        rows = {line[:16].strip(): line[16:].split() for line in text.splitlines()[2:]}
+        assert rows["seg1 chamber 1"] == ["2", "40005", "45401", "600", "20"]
+        assert rows["PAM"] == ["7", "40010", "45416", "2000", "70"]
+        assert rows["gripper"][:3] == ["6", "40009", "45413"]
+
+    asyncio.run(main())
+
+
+def test_a_dry_run_without_a_terminal_exits_1(caplog: pytest.LogCaptureFixture) -> None:
+    """Dry run against a port nobody listens on: exit 1 and a line saying it cannot connect."""
+    settings = dataclasses.replace(LAB, port=free_port())
+    with caplog.at_level(logging.ERROR, logger="hw.festo"):
+        assert asyncio.run(dry_run_terminal(settings, DESCRIPTION, io.StringIO())) == 1
+    assert "cannot connect" in caplog.text
+
+
+# --- the command line: signals, exit codes ----------------------------------------------------
+
+
+def spawn(args: list[str], stderr_path: Path) -> subprocess.Popen[bytes]:
+    with stderr_path.open("wb") as stderr:
+        return subprocess.Popen(
+            [*BRIDGE_FESTO, *args],
+            cwd=REPO,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+        )
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_writes_zeros_then_exits_0(sig: signal.Signals, tmp_path: Path) -> None:
+    """`sopra bridge festo` on SIGTERM/SIGINT: its last write is all zeros, then exit 0."""
+    setpoint = [25000.0] * 6 + [0.0, 100000.0]
+
+    async def main() -> None:
+        terminal = FestoTerminal(LAB, tau_s=0.005)
+        await terminal.start()
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        link = Link(ZenohSettings.server(endpoint), KEYS, N, asyncio.get_running_loop())
+        link.start()
+        stderr_path = tmp_path / "bridge.stderr"
+        args = ["--host", "127.0.0.1", "--port", str(terminal.port), "--zenoh-connect", endpoint]
+        proc = spawn(args, stderr_path)
+        try:
+            seq = 0
+            deadline = time.monotonic() + 60.0  # a loaded machine starts it slowly
+            while not terminal.setpoints_mbar().any():
+                assert time.monotonic() < deadline, stderr_path.read_text()
+                assert proc.poll() is None, stderr_path.read_text()
+                seq += 1
+                link.publish_valve_command(
+                    ValveCommand(
+                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
+                    )
+                )
+                await asyncio.sleep(0.01)
+            proc.send_signal(sig)
+            # Keep commanding until it exits: the zeros are the bridge's, not its watchdog's.
+            deadline = time.monotonic() + 30.0
+            while proc.poll() is None and time.monotonic() < deadline:
+                seq += 1
+                link.publish_valve_command(
+                    ValveCommand(
+                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
+                    )
+                )
+                await asyncio.sleep(0.01)
+            code = await asyncio.to_thread(proc.wait, 30)
+            err = stderr_path.read_text()
+            assert code == 0, err
+            writes = [r for r in terminal.requests if r.function_code == 16]
+            assert writes[-1].values == (0,) * 16, err
+            assert any(w.values == tuple(expected_registers(setpoint, True)) for w in writes)
+            assert not terminal.setpoints_mbar().any()
+            print(f"\n{sig.name}: exit {code}; stderr tail: {err.strip().splitlines()[-1]}")
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+            link.close()
+            await terminal.stop()
+
+    asyncio.run(main())
+
+
+def test_the_command_line_exits_2_on_a_map_the_terminal_refuses(tmp_path: Path) -> None:
+    """`sopra bridge festo` with a map the terminal refuses: exit 2, stderr names FC16 at 3."""
+    wrong = tmp_path / "wrong.toml"
+    shipped = (REPO / "urdf" / "sopra.toml").read_text()
+    wrong.write_text(shipped.replace("out_address = 40001 ", "out_address = 1 "))
+
+    async def main() -> None:
+        terminal = FestoTerminal(LAB)
+        await terminal.start()
+        port, endpoint = str(terminal.port), f"tcp/127.0.0.1:{free_port()}"
+        args = ["--config", str(wrong), "--host", "127.0.0.1", "--port", port]
+        proc = spawn([*args, "--zenoh-connect", endpoint], tmp_path / "wrong.stderr")
+        try:
+            code = await asyncio.to_thread(proc.wait, 90)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            await terminal.stop()
+        err = (tmp_path / "wrong.stderr").read_text()
+        assert code == 2, err
+        assert "FC16" in err and "wire address 3 " in err and "exception 2" in err, err
+
+    asyncio.run(main())
+
+
+BAD_ARGS = {
+    "port out of range": (["--port", "70000"], "--port: must be an integer in [1, 65535]"),
+    "unit id out of range": (["--unit-id", "300"], "--unit-id: must be an integer in [0, 255]"),
+    "bad table value": ([], "bridge.festo.out_offset: must be an integer"),
+}
+
+
+@pytest.mark.parametrize(("args", "expected"), BAD_ARGS.values(), ids=BAD_ARGS.keys())
+def test_the_command_line_exits_2_on_a_bad_flag_or_table(
+    args: list[str], expected: str, tmp_path: Path
+) -> None:
+    """A bad flag or [bridge.festo] value: exit 2 and one stderr line naming it."""
+    bad = tmp_path / "arm.toml"
+    bad.write_text(
+        (REPO / "urdf" / "sopra.toml").read_text().replace("out_offset = 2 ", "out_offset = -2 ")
+    )
+    config = ["--config", str(bad)] if not args else []
+    result = subprocess.run(
+        [*BRIDGE_FESTO, *config, *args], cwd=REPO, capture_output=True, text=True, timeout=90
+    )
+    assert result.returncode == 2, result.stderr
+    assert expected in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
