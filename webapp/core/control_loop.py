@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import re
 import statistics
 import threading
 import time
@@ -27,7 +26,8 @@ from control.trajectories import Trajectory
 from hw.frames import frame_bodies
 from hw.link import Link, age_s
 from hw.messages import TelemetryState, ValveCommand, as_floats
-from webapp.core.scheduling import NOT_ASKED, raise_thread_priority
+from webapp.core.fault_episodes import FaultTracker
+from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
 
 Array = NDArray[np.float64]
 SPIN_S = 0.0012
@@ -42,23 +42,6 @@ STEP_FAILED = f"internal error in the control step (see the server log): {LATCHE
 STEP_ERROR_LOG_S = 5.0
 """A step error is logged with its traceback at most this often [s]."""
 _log = logging.getLogger(__name__)
-_DIGITS = re.compile(r"\d+")
-EPISODE_GAP_S = 1.0
-"""A fault that comes back within this time continues its episode: operators and remote
-monitors get one event when an episode starts and one, with its length, when it ends [s]."""
-
-
-@dataclass
-class _Episode:
-    """One fault episode as the event log reports it."""
-
-    text: str
-    """The fault's text when the episode began."""
-    start_ns: int
-    cleared_ns: int | None = None
-    """When the fault last went away (None while present) [ns]."""
-    times: int = 1
-    """How often the fault was raised within the episode."""
 
 
 def next_tick_after(tick_ns: int, end_ns: int, period_ns: int) -> tuple[int, int]:
@@ -197,14 +180,9 @@ class ControlLoop:
         self._period_s = DEFAULT_FRAME_PERIOD_S
         self.latched: list[str] = []
         """Faults that keep the safe state until `clear_latched()` (POST /api/reset)."""
-        self.fault_log: deque[tuple[int, str, bool]] = deque(maxlen=1000)
+        self.fault_tracker = FaultTracker()
+        self.fault_log = self.fault_tracker.log
         """Fault transitions: (clock_ns, fault text, True when raised / False when cleared)."""
-        self.on_fault: Callable[[str, bool], None] | None = None
-        """Called on the loop thread with (fault, raised) at each fault transition."""
-        self._fault_keys: dict[str, str] = {}
-        self._episodes: dict[str, _Episode] = {}
-        self._fault_texts: list[str] = []
-        """The faults `_track_faults` saw last (unchanged: nothing to compare)."""
         self._error_logged_ns: dict[str, int] = {}
         """When each kind of step error was last logged (`_log_error`) [ns]."""
         self._stop = asyncio.Event()
@@ -219,6 +197,16 @@ class ControlLoop:
         must only enqueue)."""
 
     # --- commands (call on the loop thread) ------------------------------------------------
+
+    @property
+    def on_fault(self) -> Callable[[str, bool], None] | None:
+        """Called on the loop thread with (fault, raised) when a fault episode starts or ends."""
+        return self.fault_tracker.on_fault
+
+    @on_fault.setter
+    def on_fault(self, callback: Callable[[str, bool], None] | None) -> None:
+        self.fault_tracker.on_fault = callback
+
     def set_target(self, position_m: Array) -> None:
         """Hold the tip at a point (replaces any trajectory)."""
         with self.lock:
@@ -271,7 +259,8 @@ class ControlLoop:
         else:
             self.stats.scheduling = NOT_ASKED
         try:
-            await self._ticks()
+            with quick_gil_hand_over(self.realtime):
+                await self._ticks()
         finally:
             restore()
 
@@ -354,44 +343,6 @@ class ControlLoop:
             cleared, self.latched = self.latched, []
             return cleared
 
-    def _track_faults(self, now_ns: int, faults: list[str]) -> None:
-        """Log raised and cleared faults (`fault_log`, every transition); numbers (ages) don't
-        make a fault new. `on_fault` hears of episodes (`EPISODE_GAP_S`), not transitions."""
-        if self._episodes:
-            self._end_episodes(now_ns)
-        if faults == self._fault_texts:
-            return  # the same texts as last step (most steps): same keys, no transition
-        self._fault_texts = faults
-        keys = {_DIGITS.sub("#", f): f for f in faults}
-        for key, text in keys.items():
-            if key not in self._fault_keys:
-                self.fault_log.append((now_ns, text, True))
-                episode = self._episodes.get(key)
-                if episode is None:
-                    self._episodes[key] = _Episode(text, now_ns)
-                    if self.on_fault is not None:
-                        self.on_fault(text, True)
-                else:
-                    episode.cleared_ns = None
-                    episode.times += 1
-        for key, text in self._fault_keys.items():
-            if key not in keys:
-                self.fault_log.append((now_ns, text, False))
-                self._episodes[key].cleared_ns = now_ns
-        self._fault_keys = keys
-
-    def _end_episodes(self, now_ns: int) -> None:
-        """Report the episodes whose fault has stayed away for `EPISODE_GAP_S`."""
-        gap_ns = int(EPISODE_GAP_S * 1e9)
-        for key, episode in list(self._episodes.items()):
-            if episode.cleared_ns is None or now_ns - episode.cleared_ns < gap_ns:
-                continue
-            del self._episodes[key]
-            if self.on_fault is not None:
-                length_s = (episode.cleared_ns - episode.start_ns) * 1e-9
-                times = f", {episode.times} times" if episode.times > 1 else ""
-                self.on_fault(f"{episode.text} (for {length_s:.2f} s{times})", False)
-
     def missing_bridges(self) -> list[str]:
         """A fault text for each bridge whose liveliness token is absent (valve, mocap)."""
         link = self.link
@@ -444,7 +395,7 @@ class ControlLoop:
         if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)
         self.mode, self.faults = mode, faults
-        self._track_faults(now_ns, faults)
+        self.fault_tracker.track(now_ns, faults)
         if self.seq % self.telemetry_every == 0:
             self._publish_telemetry(now_ns)
 
@@ -495,7 +446,7 @@ class ControlLoop:
             self.faults = list(self.latched)
             n = self.controller.robot.n_channels
             sent = self._try(now_ns, "the safe state", lambda: self._send([0.0] * n))
-            self._try(now_ns, "the fault", lambda: self._track_faults(now_ns, self.faults))
+            self._try(now_ns, "the fault", lambda: self.fault_tracker.track(now_ns, self.faults))
             if not sent or self.seq % self.telemetry_every == 0:
                 self._try(now_ns, "telemetry", lambda: self._publish_telemetry(now_ns))
 

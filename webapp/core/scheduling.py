@@ -10,6 +10,10 @@ keeps it busy, and then the kernel's real-time throttling (95 % per CPU) still l
 rest to normal threads. The loop's policy is not inherited (SCHED_RESET_ON_FORK): threads
 and processes it starts run normally.
 
+Waking on time is not running on time: the woken thread also needs the GIL, and Python asks
+its holder to let go only after the switch interval; the loop's run shortens it
+(`quick_gil_hand_over`).
+
 The Zenoh threads of the loop's process get SCHED_FIFO too, below the loop: their callbacks
 take the GIL to decode mocap and valve state, and a normal thread preempted while holding it
 (by the bridge process, say) would stall the loop behind it — priority inversion through the
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Callable, Iterator
 
 NOT_ASKED = "SCHED_OTHER (real-time scheduling not asked for)"
@@ -32,6 +37,24 @@ CONTROL_PRIORITY = 49
 network interrupts that bring mocap in can still preempt it."""
 LINK_PRIORITY = 10
 """SCHED_FIFO priority of the Zenoh threads in the loop's process (below the loop)."""
+GIL_SWITCH_INTERVAL_S = 5e-4
+"""How long a thread that wants the GIL waits before the holder is asked to let go [s]. The
+kernel wakes the loop's thread on time; Python's default (5 ms) would then keep it waiting
+for the GIL behind a viewer, API or recorder thread for up to a whole 200 Hz period."""
+
+
+@contextlib.contextmanager
+def quick_gil_hand_over(enabled: bool = True) -> Iterator[None]:
+    """The process's GIL switch interval at `GIL_SWITCH_INTERVAL_S` inside (restored after)."""
+    if not enabled:
+        yield
+        return
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, GIL_SWITCH_INTERVAL_S))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
 
 
 def raise_thread_priority(

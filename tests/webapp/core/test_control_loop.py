@@ -256,7 +256,12 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             assert summary["scheduling"].startswith("SCHED_OTHER (SCHED_FIFO refused")
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
         assert modes == ["safe", "holding"], modes
-        assert safe_cmds and all(s.faults == ["no mocap estimate"] for s in safe_cmds)
+        # Before the first estimate: safe, saying why (and which bridge has not appeared yet).
+        assert safe_cmds and all(s.faults[0] == "no mocap estimate" for s in safe_cmds)
+        assert all(
+            set(s.faults[1:]) <= {"valve bridge not connected", "mocap bridge not connected"}
+            for s in safe_cmds
+        )
         first_safe_seqs = {s.seq for s in safe_cmds}
         vented = [c for c, _ in received if c.seq in first_safe_seqs]
         assert vented and all(p == 0.0 for c in vented for p in c.pressure_pa)

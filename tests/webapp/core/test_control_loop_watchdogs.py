@@ -27,12 +27,12 @@ from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
 from webapp.core.control_loop import (
-    EPISODE_GAP_S,
     STEP_FAILED,
     ControlLoop,
     LoopStats,
     next_tick_after,
 )
+from webapp.core.fault_episodes import EPISODE_GAP_S
 from webapp.core.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
