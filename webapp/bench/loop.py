@@ -32,7 +32,8 @@ from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
 from webapp.bench.zenoh_roundtrip import _free_port
-from webapp.core.control_loop import ControlLoop, LoopStats, next_tick_after
+from webapp.core.control_loop import ControlLoop, next_tick_after
+from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
 
 FLOOR_START_S = 30.0
@@ -214,10 +215,13 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
         await floor.start()
         control.stats.link_scheduling = link_scheduling
         control.stats.reset()  # measure from here: connected and holding
+        t0 = time.monotonic()
         await asyncio.sleep(seconds)
+        window_s = time.monotonic() - t0  # more than `seconds` when this thread woke late
         control.stop()
         await task
         summary = control.stats.summary()
+        summary["window_s"] = window_s
         events = list(control.stats.miss_events)
         bare = await floor.result()
         # A stall of the machine delays both processes' wake-ups by the same amount, so their

@@ -50,7 +50,7 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "festo", "qualisys")
+PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "served", "festo", "qualisys")
 """What `sopra bench --only` can pick."""
 
 
@@ -104,6 +104,14 @@ def run_bench(
         api = bench_api_state(loop_seconds, realtime=realtime)
         out["api_state_rps"] = api["rps"]
         out["api_state"] = api
+    if "served" in only:
+        from webapp.bench.served import bench_served
+
+        say(
+            f"sopra serve with its simulator: {2 * loop_seconds:g} s idle, then "
+            f"{2 * loop_seconds:g} s with one viewer client (start-up first)…"
+        )
+        out["served"] = dataclasses.asdict(bench_served(2 * loop_seconds, realtime))
     if "festo" in only:
         from webapp.bench.festo_cycle import bench_festo_cycle
 
@@ -190,6 +198,10 @@ def format_report(result: dict[str, Any]) -> str:
             f"  start-up: landing page and 3D view answer {api['startup_page_s']:.2f} s after "
             f"`sopra serve` starts, the arm is held at {api['startup_arm_holding_s']:.2f} s"
         )
+    if "served" in result:
+        from webapp.bench.served import ServedBench
+
+        out(ServedBench.from_dict(result["served"]).format_report())
     if "festo_cycle_us" in result:
         from webapp.bench.festo_cycle import FestoCycleBench
 

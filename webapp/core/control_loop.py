@@ -14,8 +14,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +25,7 @@ from hw.frames import frame_bodies
 from hw.link import Link, age_s
 from hw.messages import TelemetryState, ValveCommand, as_floats
 from webapp.core.fault_episodes import FaultTracker
+from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
 
 Array = NDArray[np.float64]
@@ -66,72 +65,6 @@ def check_rate_hz(rate_hz: float) -> float:
             f"control rate must be in [{RATE_HZ_MIN:g}, {RATE_HZ_MAX:g}] Hz, got {rate_hz:g}"
         )
     return rate_hz
-
-
-@dataclass
-class LoopStats:
-    """Step timing kept for the API and `sopra bench` (last `window` steps + counters)."""
-
-    window: int = 20000
-
-    def __post_init__(self) -> None:
-        self.scheduling = "not running"
-        """How the loop's thread is scheduled (set by `ControlLoop.run`)."""
-        self.link_scheduling = NOT_ASKED
-        """How the link's Zenoh threads were started (set by whoever opened the link)."""
-        self.reset()
-
-    def reset(self) -> None:
-        """Forget the timings and counters (measure from now)."""
-        self.compute_us: deque[float] = deque(maxlen=self.window)
-        self.lateness_us: deque[float] = deque(maxlen=self.window)
-        self.latency_us: deque[float] = deque(maxlen=self.window)
-        self.steps = 0
-        self.misses = 0
-        self.step_errors = 0
-        """Steps that raised (`ControlLoop.guarded_step`): each one vented and latched."""
-        self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
-        """(clock_ns at the late step's end, ticks missed there) of recent misses."""
-
-    def count(self, end_ns: int, missed: int) -> None:
-        """One step that ended at `end_ns` with `missed` ticks (`next_tick_after`): skipped
-        ticks count as steps and as misses."""
-        self.steps += max(1, missed)
-        if missed:
-            self.misses += missed
-            self.miss_events.append((end_ns, missed))
-
-    def copy(self) -> LoopStats:
-        """A detached copy (the windows copied), to summarize off the loop's thread."""
-        out = LoopStats(self.window)
-        out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
-        out.steps, out.misses, out.step_errors = self.steps, self.misses, self.step_errors
-        for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
-            getattr(out, name).extend(getattr(self, name))
-        return out
-
-    def summary(self) -> dict[str, Any]:
-        def pct(values: deque[float]) -> dict[str, float | None]:
-            if not values:
-                return {"p50": None, "p99": None, "max": None}
-            arr = np.fromiter(values, float)
-            return {
-                "p50": float(np.percentile(arr, 50)),
-                "p99": float(np.percentile(arr, 99)),
-                "max": float(arr.max()),
-            }
-
-        return {
-            "scheduling": self.scheduling,
-            "link_scheduling": self.link_scheduling,
-            "steps": self.steps,
-            "misses": self.misses,
-            "step_errors": self.step_errors,
-            "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
-            "compute_us": pct(self.compute_us),
-            "lateness_us": pct(self.lateness_us),
-            "mocap_to_command_us": pct(self.latency_us),
-        }
 
 
 class ControlLoop:
@@ -178,6 +111,8 @@ class ControlLoop:
         """Arrival of the newest fresh frame (new seq, taken by the estimator) [ns]."""
         self._intervals_ns: deque[float] = deque(maxlen=FRAME_PERIOD_WINDOW)
         self._period_s = DEFAULT_FRAME_PERIOD_S
+        self._holding = False
+        """The last step held the last pressures for want of fresh mocap."""
         self.latched: list[str] = []
         """Faults that keep the safe state until `clear_latched()` (POST /api/reset)."""
         self.fault_tracker = FaultTracker()
@@ -376,6 +311,8 @@ class ControlLoop:
                 pressure = self.last_command.pressure_pa
             mode = "running" if self._trajectory is not None else "holding"
             faults = [f"mocap stale {age * 1e3:.0f} ms: holding pressures"]
+            if not self._holding:
+                self.stats.stale_holds += 1
         else:
             ref = self.reference(now_ns)
             if ref is None:
@@ -390,6 +327,7 @@ class ControlLoop:
             mode = "running" if self._trajectory is not None else "holding"
             if out.unreachable:
                 faults.append("target unreachable: holding")
+        self._holding = bool(faults) and faults[0].endswith("holding pressures")
         faults += self.missing_bridges()
         self._send(pressure)
         if ran and fresh:  # the first command computed from this frame

@@ -130,8 +130,11 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         loop, bare = doc[key], doc[key]["bare_ticks"]
         assert loop["rate_hz"] == rate_hz and loop["scheduling"] == bare["scheduling"]
         assert loop["link_scheduling"].startswith("SCHED_")
-        # The floor process ticked over the same window as the loop (±10 %).
-        assert abs(bare["steps"] / loop["steps"] - 1.0) <= 0.10, (loop, bare)
+        # Both ticked at the rate over their windows (±10 %): the floor over `seconds`, the
+        # loop from its reset to its stop (later than `seconds` when the bench's own thread
+        # woke late on a loaded machine).
+        assert abs(bare["steps"] / (rate_hz * loop["seconds"]) - 1.0) <= 0.10, bare
+        assert abs(loop["steps"] / (rate_hz * loop["window_s"]) - 1.0) <= 0.10, loop
         assert 0.0 <= bare["deadline_miss_fraction"] <= 1.0
         assert 0 <= loop["misses_with_floor"] <= loop["misses"]
         assert 0.0 <= loop["misses_with_floor_by_chance"] <= loop["misses"]

@@ -29,10 +29,10 @@ from hw.sim.plant import SimPlant
 from webapp.core.control_loop import (
     STEP_FAILED,
     ControlLoop,
-    LoopStats,
     next_tick_after,
 )
 from webapp.core.fault_episodes import EPISODE_GAP_S
+from webapp.core.loop_stats import LoopStats
 from webapp.core.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
@@ -460,6 +460,7 @@ def test_a_flickering_hold_is_one_episode_with_two_events(stepper: Stepper) -> N
     assert [raised for _, raised in events] == [True]
     assert events[0][0].startswith("mocap stale") and events[0][0].endswith("holding pressures")
     assert len(stepper.loop.fault_log) == 20
+    assert stepper.loop.stats.stale_holds == 10
     stepper.tick(n=round(EPISODE_GAP_S / 0.005) - 2)
     assert len(events) == 1  # not yet a whole gap since the last hold
     stepper.tick(n=3)

@@ -1,0 +1,172 @@
+"""`sopra bench --only served`: what the served system costs on this machine.
+
+Starts `sopra serve` with its simulator, waits until it is ready, then measures two phases
+of `seconds` each: idle (no browser), and with one viewer client reading every frame (the
+websocket client a browser is to viser, no rendering). Per phase: CPU of the server and of
+`sopra bridge sim` [% of one core, from /proc], the loop's deadline misses beside the
+machine's floor (a bare process ticking at the loop's rate and priority over the same
+window), the loop's compute p50 beside an isolated control step measured in the same run,
+stale-mocap holds per minute, and the frames and bytes the viewer client received.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from control import load_robot
+from webapp.bench.api_load import _request, _viewer_client, served
+from webapp.bench.loop import FloorProcess, bench_control_step
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of a process so far [s] (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+@dataclass(frozen=True)
+class ServedPhase:
+    """One phase of the served bench."""
+
+    name: str
+    seconds: float
+    server_cpu_pct: float
+    """CPU of the `sopra serve` process [% of one core]."""
+    sim_cpu_pct: float
+    """CPU of its `sopra bridge sim` child [% of one core]."""
+    steps: int
+    misses: int
+    deadline_miss_fraction: float
+    floor_fraction: float
+    """Late wake-ups of a bare process ticking beside it at the same rate and priority."""
+    compute_p50_us: float
+    """The loop's step compute p50 at the phase's end (its window: the last ≤ 20000 steps)."""
+    stale_holds_per_min: float
+    viewer_frames_per_s: float
+    viewer_kbytes_per_s: float
+
+
+@dataclass(frozen=True)
+class ServedBench:
+    """Both phases, and the isolated step measured in the same run."""
+
+    rate_hz: float
+    scheduling: str
+    isolated_step_p50_us: float
+    idle: ServedPhase
+    one_viewer: ServedPhase
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ServedBench:
+        """The inverse of `dataclasses.asdict` (the `--json` document back)."""
+        phases = {k: ServedPhase(**d[k]) for k in ("idle", "one_viewer")}
+        return cls(**{**d, **phases})
+
+    def format_report(self) -> str:
+        lines = [
+            f"served system (sopra serve + sopra bridge sim, SIMULATION; loop {self.rate_hz:g} Hz, "
+            f"{self.scheduling}); isolated control step p50 {self.isolated_step_p50_us:.0f} µs"
+        ]
+        for p in (self.idle, self.one_viewer):
+            lines.append(
+                f"  {p.name:10} {p.seconds:g} s: CPU serve {p.server_cpu_pct:5.1f} %, bridge sim "
+                f"{p.sim_cpu_pct:5.1f} % (of one core); misses {p.deadline_miss_fraction:.2%} "
+                f"({p.misses} of {p.steps}), floor {p.floor_fraction:.2%}; compute p50 "
+                f"{p.compute_p50_us:.0f} µs (×{p.compute_p50_us / self.isolated_step_p50_us:.2f} "
+                f"the isolated step); stale holds {p.stale_holds_per_min:.1f}/min; viewer "
+                f"{p.viewer_frames_per_s:.0f} frames/s, {p.viewer_kbytes_per_s:.0f} kB/s"
+            )
+        return "\n".join(lines)
+
+
+async def _phase(
+    name: str,
+    pids: tuple[int, int],
+    api_port: int,
+    viser_port: int | None,
+    seconds: float,
+    rate_hz: float,
+    realtime: bool,
+) -> ServedPhase:
+    stop = asyncio.Event()
+    received: list[int] = []
+    viewer = None
+    if viser_port is not None:
+        viewer = asyncio.create_task(_viewer_client(viser_port, stop, received))
+        await asyncio.sleep(2.0)  # past the connect-time backlog of the scene
+        received.clear()
+    floor = FloorProcess(rate_hz, seconds, realtime)
+    try:
+        await floor.start()
+        before = json.loads(_request(api_port, "/api/state")[1])["loop"]
+        cpu0 = [_cpu_s(p) for p in pids]
+        t0 = time.monotonic()
+        await asyncio.sleep(seconds)
+        elapsed = time.monotonic() - t0
+        cpu1 = [_cpu_s(p) for p in pids]
+        after = json.loads(_request(api_port, "/api/state")[1])["loop"]
+        floor_fraction = float((await floor.result())["deadline_miss_fraction"])
+    finally:
+        floor.close()
+        stop.set()
+        if viewer is not None:
+            await viewer
+    steps = after["steps"] - before["steps"]
+    misses = after["misses"] - before["misses"]
+    server_cpu, sim_cpu = (100.0 * (b - a) / elapsed for a, b in zip(cpu0, cpu1, strict=True))
+    return ServedPhase(
+        name=name,
+        seconds=seconds,
+        server_cpu_pct=server_cpu,
+        sim_cpu_pct=sim_cpu,
+        steps=steps,
+        misses=misses,
+        deadline_miss_fraction=misses / steps if steps else 0.0,
+        floor_fraction=floor_fraction,
+        compute_p50_us=float(after["compute_us"]["p50"]),
+        stale_holds_per_min=60.0 * (after["stale_holds"] - before["stale_holds"]) / elapsed,
+        viewer_frames_per_s=len(received) / elapsed,
+        viewer_kbytes_per_s=sum(received) / elapsed / 1e3,
+    )
+
+
+def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
+    """`sopra serve` idle for `seconds`, then with one viewer client for `seconds`."""
+    from webapp.core.runtime import ServeSettings
+
+    isolated = bench_control_step(load_robot())["p50"]
+    rate_hz = ServeSettings.rate_hz
+    with served("benchserved", None, realtime) as (pid, api_port, viser_port, _startup):
+        children = _children(pid)
+        if len(children) != 1:
+            raise RuntimeError(f"expected one bridge child of sopra serve, found {children}")
+        pids = (pid, children[0])
+
+        async def phases() -> tuple[ServedPhase, ServedPhase]:
+            idle = await _phase("idle", pids, api_port, None, seconds, rate_hz, realtime)
+            viewer = await _phase(
+                "one viewer", pids, api_port, viser_port, seconds, rate_hz, realtime
+            )
+            return idle, viewer
+
+        idle, one_viewer = asyncio.run(phases())
+        loop: dict[str, Any] = json.loads(_request(api_port, "/api/state")[1])["loop"]
+    return ServedBench(
+        rate_hz=rate_hz,
+        scheduling=loop["scheduling"],
+        isolated_step_p50_us=isolated,
+        idle=idle,
+        one_viewer=one_viewer,
+    )

@@ -1,0 +1,83 @@
+"""Timing statistics of the control loop: per-step compute, start lateness and mocap → command
+latency over a window, and the counters (steps, misses, errors, holds) the API and
+`sopra bench` report."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from webapp.core.scheduling import NOT_ASKED
+
+
+@dataclass
+class LoopStats:
+    """Step timing kept for the API and `sopra bench` (last `window` steps + counters)."""
+
+    window: int = 20000
+
+    def __post_init__(self) -> None:
+        self.scheduling = "not running"
+        """How the loop's thread is scheduled (set by `ControlLoop.run`)."""
+        self.link_scheduling = NOT_ASKED
+        """How the link's Zenoh threads were started (set by whoever opened the link)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the timings and counters (measure from now)."""
+        self.compute_us: deque[float] = deque(maxlen=self.window)
+        self.lateness_us: deque[float] = deque(maxlen=self.window)
+        self.latency_us: deque[float] = deque(maxlen=self.window)
+        self.steps = 0
+        self.misses = 0
+        self.step_errors = 0
+        """Steps that raised (`ControlLoop.guarded_step`): each one vented and latched."""
+        self.stale_holds = 0
+        """Times the loop began holding the last pressures for want of fresh mocap."""
+        self.miss_events: deque[tuple[int, int]] = deque(maxlen=self.window)
+        """(clock_ns at the late step's end, ticks missed there) of recent misses."""
+
+    def count(self, end_ns: int, missed: int) -> None:
+        """One step that ended at `end_ns` with `missed` ticks (`next_tick_after`): skipped
+        ticks count as steps and as misses."""
+        self.steps += max(1, missed)
+        if missed:
+            self.misses += missed
+            self.miss_events.append((end_ns, missed))
+
+    def copy(self) -> LoopStats:
+        """A detached copy (the windows copied), to summarize off the loop's thread."""
+        out = LoopStats(self.window)
+        out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
+        out.steps, out.misses, out.step_errors = self.steps, self.misses, self.step_errors
+        out.stale_holds = self.stale_holds
+        for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
+            getattr(out, name).extend(getattr(self, name))
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        def pct(values: deque[float]) -> dict[str, float | None]:
+            if not values:
+                return {"p50": None, "p99": None, "max": None}
+            arr = np.fromiter(values, float)
+            return {
+                "p50": float(np.percentile(arr, 50)),
+                "p99": float(np.percentile(arr, 99)),
+                "max": float(arr.max()),
+            }
+
+        return {
+            "scheduling": self.scheduling,
+            "link_scheduling": self.link_scheduling,
+            "steps": self.steps,
+            "misses": self.misses,
+            "step_errors": self.step_errors,
+            "stale_holds": self.stale_holds,
+            "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
+            "compute_us": pct(self.compute_us),
+            "lateness_us": pct(self.lateness_us),
+            "mocap_to_command_us": pct(self.latency_us),
+        }
