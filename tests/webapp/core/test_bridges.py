@@ -1,0 +1,75 @@
+"""The bridge children `sopra serve --bridges` starts: which processes, connected where."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from webapp.core.bridges import bridge_commands, describe_bridges
+from webapp.core.runtime import BRIDGE_SETS, ServeSettings
+
+ENDPOINT = "tcp/127.0.0.1:17001"
+
+
+def _settings(bridges: tuple[str, ...], **kw: object) -> ServeSettings:
+    return ServeSettings(zenoh_listen=(ENDPOINT,), robot="armx", bridges=bridges, **kw)
+
+
+def _flag(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+@pytest.mark.parametrize("bridges", BRIDGE_SETS, ids=lambda b: ",".join(b) or "none")
+def test_each_set_starts_its_bridges_on_the_servers_wire(bridges: tuple[str, ...]) -> None:
+    """Every child is a `sopra bridge KIND` of this robot, connected to the server's endpoint
+    and ending with it; the emulator comes first with both real bridges on its ports."""
+    argvs = bridge_commands(_settings(bridges, config_path=Path("arm.toml")), parent_pid=4242)
+    kinds = [argv[argv.index("bridge") + 1] for argv in argvs]
+    assert kinds == (["emulate", "festo", "qualisys"] if bridges == ("emulate",) else list(bridges))
+    for argv in argvs:
+        assert argv[:3] == [sys.executable, "-m", "webapp.cli"]
+        assert _flag(argv, "--robot") == "armx" and _flag(argv, "--zenoh-connect") == ENDPOINT
+        assert _flag(argv, "--config") == "arm.toml"
+        if sys.platform.startswith("linux"):
+            assert _flag(argv, "--parent-pid") == "4242"
+    if bridges == ("emulate",):
+        emulate, festo, qualisys = argvs
+        assert _flag(festo, "--port") == _flag(emulate, "--modbus-port")
+        assert _flag(qualisys, "--port") == _flag(emulate, "--qtm-port")
+        assert _flag(festo, "--host") == _flag(qualisys, "--host") == "127.0.0.1"
+    assert describe_bridges(bridges)
+
+
+def test_a_server_listening_on_all_interfaces_gives_its_children_loopback() -> None:
+    """--zenoh-listen tcp/0.0.0.0:P: the children connect to 127.0.0.1:P."""
+    settings = ServeSettings(zenoh_listen=("tcp/0.0.0.0:17002",), bridges=("sim",))
+    (argv,) = bridge_commands(settings, parent_pid=1)
+    assert _flag(argv, "--zenoh-connect") == "tcp/127.0.0.1:17002"
+
+
+def test_an_unknown_set_is_refused_naming_the_choices() -> None:
+    """ServeSettings refuses a bridge set it cannot start (the CLI turns it into exit 2)."""
+    with pytest.raises(ValueError, match="--bridges must be one of sim, emulate, festo,qualisys"):
+        _settings(("sim", "festo"))
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--bridges", "warp"], "--bridges must be one of"),
+        (["--no-sim", "--bridges", "sim"], "--no-sim and --bridges sim contradict each other"),
+    ],
+)
+def test_the_command_line_refuses_a_bad_bridge_set(args: list[str], says: str) -> None:
+    """`sopra serve` with a bad --bridges: exit 2 and one line saying what is wrong."""
+    done = subprocess.run(
+        [sys.executable, "-m", "webapp.cli", "serve", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1 and says in done.stderr
