@@ -3,7 +3,9 @@ target when that changes elsewhere (REST, a task, another browser).
 
 Drag phases (viser 1.1 `on_update`, event.phase): "start" marks the client as dragging,
 "update" sends the position to the runtime at most every `throttle_s` (one request in
-flight at a time), "end" always sends the final position. A refused final position (not
+flight at a time), "end" always has the final position answered: by the last "update"
+request when that was for the same position (no second, identical reachability check
+queued behind the first), else by a new request. A refused final position (not
 reachable in the current mode) snaps the gizmo back to the current target and tells the
 dragging client why; a refused intermediate one is only reported. While anyone drags, or a
 request is on its way, the gizmo is left alone; otherwise it is put at the telemetry target.
@@ -30,6 +32,7 @@ from numpy.typing import NDArray
 from hw.messages import TelemetryState
 from webapp.core.runtime import UnreachableTargetError
 from webapp.viewer.commands import Commands, recorded_as
+from webapp.viewer.viewer_access import notify
 
 Array = NDArray[np.float64]
 GIZMO_NAME = "/target"
@@ -45,6 +48,17 @@ class TargetResult(NamedTuple):
     """Sent at the end of a drag (else an intermediate, throttled one)."""
     error: str | None
     client: viser.ClientHandle | None
+
+
+class _Request:
+    """One target request of a drag; `final` may be set while it is on its way."""
+
+    def __init__(self, position_m: Array, final: bool, client: viser.ClientHandle | None) -> None:
+        self.position_m = position_m
+        self.final = final
+        self.client = client
+        self.done = False
+        self.error: str | None = None
 
 
 class TargetGizmo:
@@ -79,6 +93,8 @@ class TargetGizmo:
         self._dragging: set[int] = set()
         self._refused: dict[int, str] = {}
         """Clients whose current drag was refused, and why (ignored until its end)."""
+        self._last_request: dict[int, _Request] = {}
+        """Each dragging client's last intermediate request (its answer may be the final's)."""
         self._last_sent_s = 0.0
         self.results: queue.SimpleQueue[TargetResult] = queue.SimpleQueue()
         self.status = ""
@@ -97,6 +113,7 @@ class TargetGizmo:
         if event.phase == "start":
             refusal = self.permit(event.client) if self.permit is not None else None
             with self._lock:
+                self._last_request.pop(client_id, None)
                 if refusal is None:
                     self._refused.pop(client_id, None)
                     self._dragging.add(client_id)
@@ -116,21 +133,35 @@ class TargetGizmo:
         if event.phase == "end":
             with self._lock:
                 self._dragging.discard(client_id)
-            self._send(position, final=True, client=event.client)
+                last = self._last_request.pop(client_id, None)
+                answered = last is not None and np.array_equal(last.position_m, position)
+                if answered and last is not None:
+                    last.final, last.client = True, event.client
+                    if last.done:  # answered already, as an intermediate: answer it again
+                        self.results.put(TargetResult(position, True, last.error, event.client))
+            if not answered:
+                self._send(position, final=True, client=event.client)
             return
         now = time.monotonic()
         if now - self._last_sent_s >= self.throttle_s and self.commands.in_flight("target") == 0:
             self._last_sent_s = now
-            self._send(position, final=False, client=event.client)
+            request = self._send(position, final=False, client=event.client)
+            with self._lock:
+                if request is not None and client_id in self._dragging:
+                    self._last_request[client_id] = request
 
-    def _send(self, position: Array, final: bool, client: viser.ClientHandle | None) -> None:
+    def _send(
+        self, position: Array, final: bool, client: viser.ClientHandle | None
+    ) -> _Request | None:
+        """Ask the runtime for `position`; the request, or None if it was refused here."""
         if position.shape != (3,) or not np.isfinite(position).all():
             self.results.put(TargetResult(position, final, "not a finite position", client))
-            return
+            return None
         refusal = self.permit(client) if self.permit is not None else None  # the heartbeat
         if refusal is not None:
             self.results.put(TargetResult(position, final, refusal, client))
-            return
+            return None
+        request = _Request(position, final, client)
 
         def done(future: concurrent.futures.Future[None]) -> None:
             error = None
@@ -141,12 +172,20 @@ class TargetGizmo:
                 error = str(exc)
             elif exc is not None:
                 error = f"internal error: {exc!r}"
-            self.results.put(TargetResult(position, final, error, client))
+            with self._lock:  # `final` may have been set by the drag's end meanwhile
+                request.done, request.error = True, error
+                self.results.put(TargetResult(position, request.final, error, request.client))
 
         if not self.commands.set_target(position, done, client=recorded_as(client)):
             self.results.put(TargetResult(position, final, "server not running", client))
+            return None
+        return request
 
     # --- the viewer's update thread ---------------------------------------------------------
+    def resync(self) -> None:
+        """Put the gizmo at the target on the next `update` (a browser connected)."""
+        self._resync = True
+
     def update(self, state: TelemetryState) -> None:
         """Handle answers to requests and follow the telemetry target."""
         while True:
@@ -172,7 +211,4 @@ class TargetGizmo:
         self.status = f"target ({p_cm}) cm refused: {result.error}"
         if result.final:
             self._resync = True  # back to wherever the target is now
-            if result.client is not None:
-                result.client.add_notification(
-                    "Target refused", result.error, color="red", auto_close_seconds=5.0
-                )
+            notify(result.client, "Target refused", result.error, "red")

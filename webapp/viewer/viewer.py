@@ -2,12 +2,20 @@
 thread that reads `Runtime.snapshot` and redraws.
 
 Threads: viser runs its own thread (websocket server and event loop) plus a callback pool;
-this module adds the update thread (`rate_hz`, redraws whenever a new telemetry snapshot is
-there, i.e. at the telemetry rate) and, at start-up, the workspace thread. None of them
+this module adds the update thread and, at start-up, the workspace thread. None of them
 touches controller state: requests go to the runtime's loop through `Commands`, and what
 is drawn comes from the immutable snapshot, `Runtime.scene_objects()` and the task list.
 Every handle is server-scoped, so all browsers see the same scene; viser relays a drag to
 the other browsers itself. An exception in here is logged and the thread carries on.
+
+Work only for someone: the update thread ticks at `rate_hz` (the most redraws per second),
+and while no browser is connected a tick does nothing but count itself. viser keeps the
+newest value of every server-scoped property in its broadcast buffer and replays that to
+each browser that connects, so what a newcomer first sees is the scene as last drawn; the
+first tick with a browser after none therefore redraws everything that may have gone stale
+(arm, gizmo, objects, trace, plots, status) before the next tick would have. With browsers,
+each part is sent only when it changed visibly: the arm through `redraw.ArmRedrawGate`, the
+gizmo, objects and trace through their own dead bands, the panel at 5 Hz.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from webapp.viewer.commands import Commands, recorded_as
 from webapp.viewer.objects_view import ObjectsView
 from webapp.viewer.panels import Panels
 from webapp.viewer.pick_plan import ReachChecker, plan_pick_place
+from webapp.viewer.redraw import DEFAULT_RATE_HZ, check_rate_hz
 from webapp.viewer.status import status_markdown
 from webapp.viewer.target_gizmo import TargetGizmo
 from webapp.viewer.traces import TraceView, active_trajectory
@@ -46,6 +55,7 @@ PLOT_WINDOW_S = 10.0
 PLOT_SAMPLE_S = 0.04
 SLOW_PERIOD_S = 0.2
 """Plots, status, objects, trace and checkbox sync are refreshed at 5 Hz."""
+STATS_WINDOW_S = 2.0
 
 
 class Viewer:
@@ -55,14 +65,18 @@ class Viewer:
         runtime: The started `Runtime` (its loop must be running).
         host: Interface viser binds to.
         port: Port asked for; viser takes the next free one when it is busy (see `port`).
-        rate_hz: Update-thread rate [Hz]; the arm is redrawn at most once per new snapshot.
+        rate_hz: Update-thread rate [Hz], in [1, 240]: the most redraws per second (the arm
+            is redrawn at most once per new snapshot, and only when it moved visibly).
     """
 
     def __init__(
-        self, runtime: Runtime, host: str = "127.0.0.1", port: int = 8080, rate_hz: float = 60.0
+        self,
+        runtime: Runtime,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        rate_hz: float = DEFAULT_RATE_HZ,
     ) -> None:
-        if not 1.0 <= rate_hz <= 240.0:
-            raise ValueError(f"viewer rate must be in [1, 240] Hz, got {rate_hz}")
+        check_rate_hz(rate_hz)
         self.runtime = runtime
         self.host = host
         self.requested_port = port
@@ -78,6 +92,13 @@ class Viewer:
         self._update_s: deque[float] = deque(maxlen=5000)
         self._update_cpu_s: deque[float] = deque(maxlen=5000)
         self._redraws: deque[float] = deque(maxlen=5000)
+        self._stale = True
+        """No browser saw the scene since the last tick: redraw all of it for the next one."""
+        self.ticks = 0
+        self.idle_ticks = 0
+        """Ticks with no browser connected (nothing done)."""
+        self.thread_cpu_s = 0.0
+        """CPU time of the update thread's ticks so far [s]."""
         self.errors = 0
         self._last_error_log_s = -1e9
 
@@ -152,9 +173,11 @@ class Viewer:
             self.server = None
 
     def stats(self) -> dict[str, Any]:
-        """Redraw rate [Hz] over the last 2 s and per-update wall and CPU time [ms]."""
+        """Redraw counts and rate [Hz] over the last 2 s, per-redraw wall and CPU time [ms],
+        redraws avoided because the arm did not move visibly (`skipped_invisible`), ticks
+        with no browser (`idle_ticks`) and the update thread's CPU time so far [s]."""
         now = time.monotonic()
-        recent = [t for t in list(self._redraws) if now - t <= 2.0]
+        recent = [t for t in list(self._redraws) if now - t <= STATS_WINDOW_S]
 
         def pct(values: deque[float]) -> dict[str, float | None]:
             arr = np.array(list(values)) * 1e3
@@ -162,11 +185,17 @@ class Viewer:
                 return {"p50": None, "p99": None}
             return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
 
+        arm = getattr(self, "arm", None)
         return {
-            "redraws": self.arm.updates if self.server is not None else 0,
-            "redraw_rate_hz": len(recent) / 2.0,
+            "rate_hz": self.rate_hz,
+            "redraws": arm.updates if arm is not None else 0,
+            "redraw_rate_hz": len(recent) / STATS_WINDOW_S,
+            "skipped_invisible": arm.skipped if arm is not None else 0,
+            "ticks": self.ticks,
+            "idle_ticks": self.idle_ticks,
             "update_ms": pct(self._update_s),
             "update_cpu_ms": pct(self._update_cpu_s),
+            "thread_cpu_s": self.thread_cpu_s,
             "errors": self.errors,
         }
 
@@ -178,6 +207,7 @@ class Viewer:
             next_s += period
             now = time.monotonic()
             next_s = max(next_s, now - period)  # after a stall: go on, don't burst
+            c0 = time.thread_time()
             try:
                 self._tick(now)
             except Exception:
@@ -185,25 +215,35 @@ class Viewer:
                 if now - self._last_error_log_s > 5.0:
                     self._last_error_log_s = now
                     log.exception("viewer update failed (%d so far)", self.errors)
+            self.thread_cpu_s += time.thread_time() - c0
 
     def _tick(self, now: float) -> None:
-        snapshot = self.runtime.snapshot
         server = self.server
         if server is None:
             return
+        self.ticks += 1
+        if not server.get_clients():
+            self.idle_ticks += 1
+            self._stale = True
+            return
+        snapshot = self.runtime.snapshot
         if snapshot is None:
             self.panels.show_status("waiting for telemetry…")
             return
+        if self._stale:
+            self._stale = False
+            self._redraw_all_next()
         state = snapshot.state
         if state.t_ns != self._last_t_ns:
             self._last_t_ns = state.t_ns
             t0, c0 = time.perf_counter(), time.thread_time()
             with server.atomic():
-                self.arm.update(state)
+                redrawn = self.arm.update(state)
                 self.gizmo.update(state)
-            self._update_s.append(time.perf_counter() - t0)
-            self._update_cpu_s.append(time.thread_time() - c0)
-            self._redraws.append(now)
+            if redrawn:
+                self._update_s.append(time.perf_counter() - t0)
+                self._update_cpu_s.append(time.thread_time() - c0)
+                self._redraws.append(now)
             self.traces.add_tip(state, now)
             self._sample_plots(state, now)
         else:
@@ -211,6 +251,16 @@ class Viewer:
         if now >= self._next_slow_s:
             self._next_slow_s = now + SLOW_PERIOD_S
             self._slow(snapshot, now)
+
+    def _redraw_all_next(self) -> None:
+        """After a time with no browser: what was drawn then may be stale, and the tips and
+        plot samples of that time were never taken. Draw everything on this tick."""
+        self._last_t_ns = 0
+        self.arm.redraw_next()
+        self.gizmo.resync()
+        self.traces.reset()
+        self._plot.clear()
+        self._next_slow_s = 0.0
 
     def _sample_plots(self, state: TelemetryState, now: float) -> None:
         if self._plot and now - self._plot[-1][0] < PLOT_SAMPLE_S:
@@ -227,14 +277,17 @@ class Viewer:
 
     def _slow(self, snapshot: Snapshot, now: float) -> None:
         state = snapshot.state
-        self.traces.update(active_trajectory(self.runtime, snapshot))
+        self.traces.update(active_trajectory(self.runtime, snapshot), now)
         self.objects.update(self.runtime.scene_objects())
         if self.commands.settled("prismatic", state.t_ns):
             self.panels.sync_prismatic(state.prismatic_enabled)
         if self._plot:
-            t = np.array([p[0] for p in self._plot]) - now
-            error = np.array([p[1] for p in self._plot])
-            pressure = np.stack([p[2] for p in self._plot])
+            samples = list(self._plot)
+            if len(samples) == 1:  # just connected: a flat line at the current values
+                samples.insert(0, (samples[0][0] - PLOT_SAMPLE_S, *samples[0][1:]))
+            t = np.array([p[0] for p in samples]) - now
+            error = np.array([p[1] for p in samples])
+            pressure = np.stack([p[2] for p in samples])
             self.panels.show_plots(t, error, pressure)
         self.panels.show_status(
             status_markdown(self.runtime, state, self.gizmo.status)

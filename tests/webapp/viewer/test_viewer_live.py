@@ -8,27 +8,32 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import viser._messages as vm
 from viewer_live_system import (
     LiveSystem,
+    arm_vertex_updates,
+    circle_target,
     click_reset_until_rearmed,
     port,
     port_is_free,
     target,
 )
-from viser_ws_client import BrowserClient, is_gui_value, is_position
+from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
+from webapp.core.runtime import UnreachableTargetError
 from webapp.core.task_runner import FINAL
-from webapp.viewer.arm_view import SEGMENTS_NAME
+from webapp.viewer.arm_view import RIGID_NAME
 from webapp.viewer.pick_plan import SIDE_STEP_M
 from webapp.viewer.viewer import LOOK_AT_M, Viewer
 
 pytestmark = pytest.mark.timeout(60)
+Stats = dict[str, Any]
 
 
 @pytest.fixture(scope="module")
@@ -82,22 +87,42 @@ def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveS
 
 def test_refused_drag_snaps_back_and_tells_the_dragger(live: LiveSystem) -> None:
     """An unreachable drag target leaves the runtime's target alone, the gizmo returns to
-    it and the dragging browser gets a notification."""
+    it and the dragging browser gets a notification.
 
-    async def scenario() -> None:
+    Refusing a far point takes the runtime a whole reachability search (every IK start
+    fails): ~0.2 s here, seconds on a loaded CI machine. The drag is answered by one such
+    search (its end has the same position as its one update); the browser waits for it, 3 s
+    plus three times what the same refusal took the runtime just before."""
+    far = np.array([0.3, 0.3, 0.1])
+    t0 = time.monotonic()
+    with pytest.raises(UnreachableTargetError):
+        live.run(live.runtime.set_target(far), timeout_s=60.0)
+    refusal_s = time.monotonic() - t0
+    timeout_s = 3.0 + 3.0 * refusal_s
+
+    async def scenario() -> float:
         async with BrowserClient(port(live)) as a:
             name = await a.node_name("TransformControlsMessage")
             before = target(live)
             t_drag = time.monotonic()
-            await a.drag(name, [(0.3, 0.3, 0.1)])
+            await a.drag(name, [tuple(far)])  # type: ignore[list-item]
+            t_end = time.monotonic()
             note = await a.wait_for(
-                lambda m: m["type"] == "NotificationShowMessage", timeout_s=3.0, after_s=t_drag
+                lambda m: m["type"] == "NotificationShowMessage",
+                timeout_s=timeout_s,
+                after_s=t_drag,
             )
+            t_note = max(t for t, m in a.received if m is note)
             assert "unreachable" in note["props"]["body"]
-            await a.wait_for(is_position(name, before, 2e-3), timeout_s=3.0, after_s=t_drag)
+            await a.wait_for(is_position(name, before, 2e-3), timeout_s=timeout_s, after_s=t_drag)
             assert np.linalg.norm(target(live) - before) < 2e-3
+            return t_note - t_end
 
-    asyncio.run(scenario())
+    latency_s = asyncio.run(scenario())
+    print(
+        f"\nfar target refused by the runtime in {refusal_s * 1e3:.0f} ms; "
+        f"the dragger told {latency_s * 1e3:.0f} ms after the drag's end"
+    )
 
 
 def test_gizmo_follows_a_target_set_elsewhere(live: LiveSystem) -> None:
@@ -114,38 +139,71 @@ def test_gizmo_follows_a_target_set_elsewhere(live: LiveSystem) -> None:
     asyncio.run(scenario())
 
 
-def test_arm_mesh_updates_at_30_hz_and_camera_frames_the_arm(live: LiveSystem) -> None:
-    """A browser receives ≥ 30 arm-mesh vertex updates per second; the initial camera looks
-    at the arm from about 0.6 m."""
+def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
+    live: LiveSystem,
+) -> None:
+    """While the target circles (a new one every 50 ms, as a drag streams them), a browser
+    receives arm-mesh vertex updates at ≥ 0.6× the viewer's rate and never more than one a
+    second above it; each redraw is one vertex buffer per mesh (no mesh is sent anew). The
+    initial camera looks at the arm from about 0.6 m.
 
-    async def scenario() -> int:
+    The lower bound is taken of the ticks that had new telemetry to show (the viewer's
+    `redraws + skipped_invisible` over the same seconds): on an idle machine that is the
+    rate itself; on a starved one the viewer cannot redraw more often than it ticks."""
+    viewer = live.viewer
+    assert viewer is not None
+    rate = viewer.rate_hz
+    warm_s, window_s = 0.75, 2.0
+
+    async def scenario() -> tuple[list[float], list[float], list[Msg], float, Stats, Stats]:
         async with BrowserClient(port(live)) as a:
             look = await a.wait_for(lambda m: m["type"] == "SetCameraLookAtMessage")
             position = await a.wait_for(lambda m: m["type"] == "SetCameraPositionMessage")
             assert np.allclose(look["look_at"], LOOK_AT_M)
             assert 0.5 < np.linalg.norm(np.subtract(position["position"], look["look_at"])) < 0.8
-            await asyncio.sleep(0.5)  # past the replayed backlog
-            t0 = time.monotonic()
-            await asyncio.sleep(1.0)
-            return sum(
-                1
+            await a.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
+            t_live = time.monotonic()
+            moving = asyncio.create_task(circle_target(live, warm_s + window_s + 0.25))
+            await asyncio.sleep(warm_s)
+            t0, before = time.monotonic(), viewer.stats()
+            await asyncio.sleep(window_s)
+            t1, after = time.monotonic(), viewer.stats()
+            await moving
+            segments = arm_vertex_updates(a.received, t0, t1)
+            rigid = arm_vertex_updates(a.received, t0, t1, RIGID_NAME)
+            new_meshes = [
+                m
                 for t, m in a.received
-                if t0 <= t < t0 + 1.0
-                and m["type"] == "SceneNodeUpdateMessage"
-                and m["name"] == SEGMENTS_NAME
-                and "vertices" in m["updates"]
-            )
+                if t >= t_live and m["type"] == "MeshMessage" and m["name"].startswith("/arm")
+            ]
+            return segments, rigid, new_meshes, t1 - t0, before, after
 
-    count = asyncio.run(scenario())
-    assert live.viewer is not None
-    stats = live.viewer.stats()
+    try:
+        segments, rigid, new_meshes, seconds, before, after = asyncio.run(scenario())
+    finally:
+        live.wait(lambda: np.linalg.norm(tip(live) - live.home) < 0.005, "the tip home", 10.0)
+    redraws = after["redraws"] - before["redraws"]
+    skipped = after["skipped_invisible"] - before["skipped_invisible"]
+    fresh_hz = (redraws + skipped) / seconds
+    received_hz = len(segments) / seconds
+    # Whole seconds from half a period before the first update: arrival jitter of less than
+    # half a period moves no update across a boundary.
+    start = segments[0] - 0.5 / rate
+    per_second = [sum(1 for t in segments if start + k <= t < start + k + 1) for k in (0, 1)]
     print(
-        f"\narm mesh updates received in 1 s: {count}; viewer: {stats['redraw_rate_hz']:.0f} Hz, "
-        f"update {stats['update_ms']['p50']:.2f} ms (p99 {stats['update_ms']['p99']:.2f}), "
-        f"CPU {stats['update_cpu_ms']['p50']:.2f} ms (p99 {stats['update_cpu_ms']['p99']:.2f})"
+        f"\nmoving arm: {received_hz:.1f} arm-mesh updates/s received, viewer "
+        f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s, "
+        f"{fresh_hz:.1f} ticks/s with new telemetry (rate {rate:g} Hz); per second "
+        f"{per_second}; redraw "
+        f"{after['update_ms']['p50']:.2f} ms (p99 {after['update_ms']['p99']:.2f}), CPU "
+        f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f})"
     )
-    assert count >= 30
-    assert stats["errors"] == 0
+    assert received_hz >= 0.6 * min(rate, fresh_hz), (received_hz, fresh_hz)
+    assert max(per_second) <= rate + 1
+    assert received_hz <= rate + 1
+    assert abs(len(rigid) - len(segments)) <= 1  # one vertex buffer per mesh and redraw
+    assert not new_meshes
+    assert after["errors"] == 0
 
 
 def test_checkbox_toggles_the_prismatic_joint_for_everyone(live: LiveSystem) -> None:
@@ -188,26 +246,40 @@ def cancel_all(live: LiveSystem) -> None:
 
 
 def test_trajectory_button_runs_the_shape_and_draws_its_reference(live: LiveSystem) -> None:
-    """The helix button submits a helix task; while it runs, the reference path is shown."""
+    """The helix button submits a helix task; while it runs, the browser is shown the
+    reference path, and it goes when the task ends. (The viewer draws only for a browser
+    connected, so the browser stays until the end.)"""
     runner = live.runner
     assert runner is not None and live.viewer is not None
     viewer = live.viewer
     known = {t.id for t in runner.list()}
 
+    def reference_shown(visible: bool) -> Callable[[Msg], bool]:
+        return lambda m: (
+            m["type"] == "SetSceneNodeVisibilityMessage"
+            and m["name"] == "/trace/reference"
+            and m["visible"] is visible
+        )
+
     async def scenario() -> None:
         async with BrowserClient(port(live)) as a:
+            await a.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
+            t_click = time.monotonic()
             await a.click("Helix")
-            live.wait(lambda: any(t.id not in known for t in runner.list()), "a new task", 3.0)
+            try:
+                live.wait(lambda: any(t.id not in known for t in runner.list()), "a new task", 3.0)
+                task = next(t for t in runner.list() if t.id not in known)
+                assert task.kind == "trajectory" and task.spec == {"shape": "helix"}
+                await a.wait_for(reference_shown(True), timeout_s=5.0, after_s=t_click)
+                assert viewer.traces.reference.visible
+                assert len(viewer.traces.reference.points) > 10
+            finally:
+                cancel_all(live)
+            t_cancel = time.monotonic()
+            await a.wait_for(reference_shown(False), timeout_s=3.0, after_s=t_cancel)
+            assert not viewer.traces.reference.visible
 
-    try:
-        asyncio.run(scenario())
-        task = next(t for t in runner.list() if t.id not in known)
-        assert task.kind == "trajectory" and task.spec == {"shape": "helix"}
-        live.wait(lambda: viewer.traces.reference.visible, "the reference path", 5.0)
-        assert len(viewer.traces.reference.points) > 10
-    finally:
-        cancel_all(live)
-    live.wait(lambda: not viewer.traces.reference.visible, "the reference path to go", 3.0)
+    asyncio.run(scenario())
 
 
 def test_pick_place_button_picks_the_object_where_mocap_sees_it(live: LiveSystem) -> None:

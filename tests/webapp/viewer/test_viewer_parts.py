@@ -22,7 +22,7 @@ from control.description import load_description
 from hw.messages import TelemetryState
 from webapp.viewer.commands import Commands
 from webapp.viewer.status import status_markdown
-from webapp.viewer.traces import TraceView, active_trajectory, polyline_segments
+from webapp.viewer.traces import TRACE_STEP_M, TraceView, active_trajectory, polyline_segments
 from webapp.viewer.workspace_view import BOTH, HIDDEN, WITH, WITHOUT, WorkspaceView
 
 DESCRIPTION = load_description()
@@ -187,11 +187,44 @@ def test_trace_keeps_only_the_last_seconds(server: viser.ViserServer) -> None:
     """Tips older than the trace length are dropped."""
     view = TraceView(server, trace_s=1.0)
     for i in range(30):
-        view.add_tip(state(tip=[0.0, 0.0, -0.3 - i * 1e-3]), now_s=i * 0.125)
-    view.update(None)
+        view.add_tip(state(tip=[0.0, 0.0, -0.3 - i * 5e-3]), now_s=i * 0.125)
+    view.update(None, now_s=29 * 0.125)
     # Tips at 2.625 … 3.625 s remain (9), joined by 8 segments.
     assert view.trace.visible and len(view.trace.points) == 8
     assert not view.reference.visible
+
+
+def test_trace_ignores_a_resting_tip_and_is_sent_only_when_it_changed(
+    server: viser.ViserServer,
+) -> None:
+    """A tip within `TRACE_STEP_M` of the last one kept adds nothing (mocap noise at rest);
+    the trace's points are set only when a tip was kept or expired; with fewer than two
+    tips, or after `reset`, the trace is hidden."""
+    view = TraceView(server, trace_s=1.0)
+    rng = np.random.default_rng(0)
+    for i in range(10):  # 2 cm straight down, 4 mm apart
+        view.add_tip(state(tip=[0.0, 0.0, -0.3 - i * 4e-3]), now_s=i * 0.02)
+    view.update(None, now_s=0.2)
+    drawn = view.trace.points.copy()
+    assert len(drawn) == 9
+    rest = np.array([0.0, 0.0, -0.3 - 9 * 4e-3])
+    for i in range(20):  # resting, with 0.3 mm of noise
+        view.add_tip(state(tip=list(rest + rng.normal(0.0, 3e-4, 3))), now_s=0.2 + i * 0.02)
+    assert len(view._tips) == 10
+    view.trace.points = np.zeros((1, 2, 3), dtype=np.float32)  # as if another writer
+    view.update(None, now_s=0.6)
+    assert len(view.trace.points) == 1  # unchanged trace: not sent again
+    view.update(None, now_s=1.05)  # the first tips expired
+    assert 1 < len(view.trace.points) < 9 and view.trace.visible
+    view.update(None, now_s=2.0)  # all of them
+    assert not view.trace.visible
+    view.add_tip(state(tip=[0.0, 0.0, -0.3]), now_s=2.0)
+    view.add_tip(state(tip=[0.0, 0.0, -0.31]), now_s=2.01)
+    view.update(None, now_s=2.02)
+    assert view.trace.visible and TRACE_STEP_M < 0.01
+    view.reset()
+    view.update(None, now_s=2.03)
+    assert not view.trace.visible
 
 
 def state(**fields: Any) -> TelemetryState:

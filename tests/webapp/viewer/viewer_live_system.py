@@ -23,6 +23,7 @@ import numpy as np
 from control.description import load_description
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import TaskRunner
+from webapp.viewer.arm_view import SEGMENTS_NAME
 from webapp.viewer.viewer import Viewer
 
 REPO = Path(__file__).resolve().parents[3]
@@ -197,3 +198,66 @@ async def click_reset_until_rearmed(browser: Any, live: LiveSystem, timeout_s: f
             raise AssertionError(f"Reset clicked for {timeout_s} s, still e-stopped")
         await browser.click("Reset")
         await asyncio.sleep(0.2)
+
+
+def arm_vertex_updates(
+    received: list[tuple[float, dict[str, Any]]], t0: float, t1: float, name: str = SEGMENTS_NAME
+) -> list[float]:
+    """Arrival times in [t0, t1) of vertex updates of mesh `name`, from a browser's
+    `received` list ((arrival monotonic time, message) pairs)."""
+    return [
+        t
+        for t, m in received
+        if t0 <= t < t1
+        and m["type"] == "SceneNodeUpdateMessage"
+        and m["name"] == name
+        and "vertices" in m["updates"]
+    ]
+
+
+async def set_target_soon(live: LiveSystem, p: np.ndarray) -> None:
+    """`Runtime.set_target` on the runtime's loop, awaited without blocking the caller's
+    loop (a browser's reader keeps time-stamping what arrives meanwhile)."""
+    future = asyncio.run_coroutine_threadsafe(live.runtime.set_target(p), live.loop)
+    await asyncio.wrap_future(future)
+
+
+async def circle_target(
+    live: LiveSystem,
+    seconds: float,
+    radius_m: float = 0.02,
+    period_s: float = 1.5,
+    step_s: float = 0.05,
+) -> None:
+    """Move the target round a horizontal circle through `live.home` for `seconds`, a new
+    target every `step_s` (as a drag or a REST client streams them), then back home."""
+    t0 = time.monotonic()
+    while (elapsed := time.monotonic() - t0) < seconds:
+        angle = 2.0 * np.pi * elapsed / period_s
+        offset = radius_m * np.array([np.cos(angle) - 1.0, np.sin(angle), 0.0])
+        await set_target_soon(live, live.home + offset)
+        await asyncio.sleep(step_s)
+    await set_target_soon(live, live.home)
+
+
+def wait_no_browser(live: LiveSystem, timeout_s: float = 10.0) -> None:
+    """Until viser has seen every earlier browser go (its disconnects are asynchronous)."""
+    viewer = live.viewer
+    assert viewer is not None and viewer.server is not None
+    server = viewer.server
+    live.wait(lambda: not server.get_clients(), "no browser connected", timeout_s)
+
+
+def wait_at_rest(live: LiveSystem, settle_s: float = 1.5, timeout_s: float = 15.0) -> None:
+    """Until the tip has been within 3 mm of the target for `settle_s`."""
+    since: list[float] = []
+
+    def rested() -> bool:
+        if live.tip_error_m() > 0.003:
+            since.clear()
+            return False
+        if not since:
+            since.append(time.monotonic())
+        return time.monotonic() - since[0] >= settle_s
+
+    live.wait(rested, "the arm at rest", timeout_s)
