@@ -194,7 +194,7 @@ class ControlLoop:
         else:
             self.stats.scheduling = NOT_ASKED
         try:
-            with quick_gil_hand_over(self.realtime):
+            with quick_gil_hand_over():
                 await self._ticks()
         finally:
             restore()

@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import sys
 import threading
 import time
 from collections import deque
@@ -163,9 +162,6 @@ class Runtime:
         """Start the control thread (Zenoh link + control loop); raises SessionError."""
         self.loop = asyncio.get_running_loop()
         self._main_thread = threading.current_thread()
-        # Planning threads hold the GIL for at most this long at a time, so the control loop
-        # waits well under a period for it (the default is 5 ms).
-        sys.setswitchinterval(0.0001)
         ready: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._control_thread = threading.Thread(
             target=lambda: asyncio.run(self._control_main(ready)), name="control", daemon=True

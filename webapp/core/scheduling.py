@@ -37,10 +37,11 @@ CONTROL_PRIORITY = 49
 network interrupts that bring mocap in can still preempt it."""
 LINK_PRIORITY = 10
 """SCHED_FIFO priority of the Zenoh threads in the loop's process (below the loop)."""
-GIL_SWITCH_INTERVAL_S = 5e-4
+GIL_SWITCH_INTERVAL_S = 1e-4
 """How long a thread that wants the GIL waits before the holder is asked to let go [s]. The
 kernel wakes the loop's thread on time; Python's default (5 ms) would then keep it waiting
-for the GIL behind a viewer, API or recorder thread for up to a whole 200 Hz period."""
+for the GIL behind a planner, viewer, API or recorder thread for up to a whole 200 Hz
+period."""
 
 
 @contextlib.contextmanager
