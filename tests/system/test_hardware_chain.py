@@ -164,6 +164,7 @@ def test_sigterm_stops_the_server_and_every_child(chain: Chain) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # 2 × 48 s of trajectories in real time, and their start-ups
 def test_tracking_through_the_hardware_is_within_1_5x_of_zenoh() -> None:
     """Helix, circle and line through the real bridges track within 1.5× the mean tip error of
     the same runs through `sopra bridge sim` (SIMULATION, default mismatch and noise)."""

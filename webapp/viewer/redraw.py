@@ -49,6 +49,10 @@ FILTER_BETA_PER_M = 100.0
 25 ms of lag), so a moving arm is redrawn at 75–95 % of a 30 Hz rate."""
 FILTER_DERIVATIVE_CUTOFF_HZ = 1.0
 """Cutoff of the speed estimate that sets the cutoff [Hz]."""
+FILTER_MIN_DT_S = 0.02
+"""Shortest step the filter takes between two samples [s] (the telemetry period): on a busy
+machine telemetry arrives bunched, and a sample a millisecond after the last would turn the
+noise into a large speed estimate, which opens the filter and lets the noise through."""
 FILTER_RESET_S = 0.5
 """A gap in telemetry longer than this restarts the filter at the new configuration [s]."""
 
@@ -161,7 +165,7 @@ class ArmRedrawGate:
         if self.filter is not None:
             if dt is None or dt > FILTER_RESET_S:
                 self.filter.reset()
-            z = self.filter(z, dt or 0.0)
+            z = self.filter(z, max(dt, FILTER_MIN_DT_S) if dt is not None else 0.0)
         if self._drawn is None or displacement_bound_m(z - self._drawn) >= self.visible_m:
             self._drawn = z
             return z / self.weights

@@ -114,9 +114,10 @@ def test_bad_flag_values_exit_2(args: list[str]) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # every part of the bench, on a machine that may be slow
 def test_bench_json_is_one_document_with_the_figures() -> None:
     """`sopra bench --json` prints one JSON document on stdout with the measured keys."""
-    result = sopra("bench", "--json")
+    result = sopra("bench", "--json", timeout=590)
     assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
     for key in ("model_update_us", "zenoh_roundtrip_us"):
@@ -147,6 +148,12 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     # Start-up: both pages answer before the workspace is done; the times are the server's
     # own (a ready server could not be measured below the interpreter's start of ~0.3 s).
     assert 0.3 < api["startup_page_s"] < 60 and 0.3 < api["startup_arm_holding_s"] < 60
+    served = doc["served"]
+    for phase in ("idle", "one_viewer"):
+        assert served[phase]["steps"] > 0 and 0 <= served[phase]["server_cpu_pct"] <= 200
+    assert served["one_viewer"]["viewer_frames_per_s"] > 0
+    assert doc["festo_cycle_us"]["p50"] > 0 and doc["festo_cycle_us"]["baseline_p50"] > 0
+    assert doc["qualisys_frame_us"]["p50"] > 0 and doc["qualisys_frame_us"]["peer_delivered"] > 0
     assert "…" in result.stderr  # progress goes to stderr
 
 
