@@ -39,7 +39,7 @@ def _conj_mul(a: list[float], b: list[float]) -> list[float]:
 def _rotate_inverse(q: list[float], v: list[float]) -> list[float]:
     """R(q)ᵀ v for a unit quaternion q (wxyz) [same unit as v]."""
     w, x, y, z = q
-    # v + 2w(v × u) + 2u × (u × v) with u = −(x, y, z): the inverse rotation.
+    # v + 2w(u × v) + 2u × (u × v) with u = −(x, y, z): the inverse rotation.
     ux, uy, uz = -x, -y, -z
     tx = 2.0 * (uy * v[2] - uz * v[1])
     ty = 2.0 * (uz * v[0] - ux * v[2])
@@ -71,12 +71,10 @@ def in_mount_frame(frame: MocapFrame) -> MocapFrame:
     bodies = []
     for b in frame.bodies:
         d = [b.position_m[0] - p0[0], b.position_m[1] - p0[1], b.position_m[2] - p0[2]]
-        bodies.append(
-            MocapBody(
-                name=b.name,
-                position_m=_rotate_inverse(q0, d),
-                wxyz=_conj_mul(q0, b.wxyz),
-                valid=b.valid,
-            )
-        )
+        p, q = _rotate_inverse(q0, d), _conj_mul(q0, b.wxyz)
+        # Finite poses far apart can overflow here: such a body cannot be placed.
+        finite = math.isfinite(p[0] + p[1] + p[2] + q[0] + q[1] + q[2] + q[3])
+        if not finite:
+            p, q = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]
+        bodies.append(MocapBody(name=b.name, position_m=p, wxyz=q, valid=b.valid and finite))
     return msgspec.structs.replace(frame, bodies=bodies)

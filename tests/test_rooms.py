@@ -48,8 +48,6 @@ def test_the_hardware_path_never_loads_the_simulator() -> None:
     script = f"""
 import importlib, json, pkgutil, sys
 for name in {HARDWARE_PATH!r}:
-    if importlib.util.find_spec(name) is None:
-        continue  # a bridge package not written yet
     module = importlib.import_module(name)
     for info in pkgutil.walk_packages(getattr(module, "__path__", []), name + "."):
         importlib.import_module(info.name)

@@ -35,6 +35,7 @@ import zenoh
 from control.description import RobotDescription, load_description
 from hw.festo.config import NO_GRIPPER, FestoConfigError, FestoSettings
 from hw.festo.terminal import (
+    MAP_EXCEPTIONS,
     PA_PER_MBAR,
     FestoCycle,
     Readback,
@@ -219,6 +220,7 @@ class FestoBridge:
         self._next_attempt = time.monotonic() + self._backoff_s
         self._last_retry_log = time.monotonic()
         self._terminal_fault = f"Festo terminal lost: {exc}; reconnecting"
+        self.readback = None  # no pressures reported that the terminal no longer stands for
         _log.error("%s: alive token withdrawn, reconnecting", exc)
 
     async def _tick(self) -> int | None:
@@ -234,8 +236,17 @@ class FestoBridge:
                     self.applied_seq = seq
                 raw = await self.cycle.read()
             except TerminalRefusedError as exc:
-                _log.error("%s", exc)
-                return EXIT_MAP
+                if exc.exception_code in MAP_EXCEPTIONS:
+                    _log.error("%s", exc)
+                    return EXIT_MAP
+                # Busy, acknowledge, gateway trouble: the map is fine; a missed answer.
+                exc = TerminalError(str(exc), lost=False)
+                self._stats["misses"] += 1
+                self._misses_in_row += 1
+                if self._misses_in_row >= DEAD_AFTER_MISSES:
+                    self._lost(exc)
+                elif self._terminal_fault is None:
+                    self._terminal_fault = f"Festo terminal not answering: {exc}"
             except TerminalError as exc:
                 self._stats["misses"] += 1
                 self._misses_in_row += 1

@@ -50,6 +50,12 @@ class TerminalError(RuntimeError):
         self.lost = lost
 
 
+MAP_EXCEPTIONS = frozenset({1, 2, 3})
+"""Modbus exceptions that mean the map or request is wrong (illegal function, data address,
+data value): the bridge stops (exit 2). Others (acknowledge, busy, gateway) are a missed
+answer."""
+
+
 class TerminalRefusedError(RuntimeError):
     """The terminal answered a request with a Modbus exception (e.g. code 2 for an address
     its map does not have): the register map is wrong; the message says which request."""

@@ -13,7 +13,8 @@ from __future__ import annotations
 from collections import deque
 
 WINDOW = 400
-"""Frames over which the smallest delay is taken (2 s at 200 Hz: follows a drifting clock)."""
+"""Frames over which the smallest delay is taken (2 s at 200 Hz), so it follows a drifting
+clock."""
 
 
 class CaptureClock:

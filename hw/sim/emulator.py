@@ -5,9 +5,10 @@ register map) and a Qualisys QTM (`hw.sim.qtm_server.QtmServer`, QTM RT, 6D bodi
 of one `SimPlant`, so the real bridges (`sopra bridge festo`, `sopra bridge qualisys`) drive
 it exactly as they would drive the lab's hardware. Setpoints written to the terminal go to
 the plant's valves (the plant's valve lag shapes what the terminal reads back as actual);
-the plant's bodies go out as QTM frames at the mocap rate, with the plant's noise, latency
-and drops, in a capture frame where the mount stands off the origin and turned about the
-vertical (the server must take every pose relative to the mount; docs/hardware.md).
+the plant's bodies go out as QTM frames at the mocap rate, with the plant's noise (none on
+the mount, which the simulated mocap treats as the fixed reference), latency and drops, in
+a capture frame where the mount stands off the origin and turned about the vertical (the
+server must take every pose relative to the mount; docs/hardware.md).
 
 Unlike `sopra bridge sim` it has no command watchdog and no Zenoh presence: those are the
 real bridges' (the terminal keeps its last setpoints, as the lab's does). With
@@ -31,6 +32,7 @@ import numpy as np
 from control.description import RobotDescription
 from control.rotations import matrix_from_quat
 from hw.festo.config import NO_GRIPPER, FestoSettings
+from hw.festo.terminal import PA_PER_MBAR
 from hw.keys import Keys
 from hw.messages import MessageError, MocapFrame
 from hw.qualisys.config import QualisysSettings
@@ -45,7 +47,6 @@ from hw.sim.qtm_server import BodyPose, QtmServer
 
 _log = logging.getLogger(__name__)
 MAX_CATCH_UP_S = 0.05
-MBAR_PER_PA = 1e-2
 
 
 @dataclass(frozen=True)
@@ -110,7 +111,6 @@ class HardwareEmulator:
             festo,
             self.settings.host,
             self.settings.modbus_port,
-            on_setpoints=self._got_setpoints,
             record=False,
         )
         # QTM's body list: the configured QTM names, then scene objects under their own names.
@@ -126,7 +126,6 @@ class HardwareEmulator:
         self.mocap_faults = MocapFaults()
         self._fault_requests: queue.SimpleQueue[SimFault] = queue.SimpleQueue()
         self._fault_link = fault_link if self.settings.fault_injection else None
-        self._setpoints_mbar: np.ndarray | None = None
         self.behind_s = 0.0
         """Simulated time dropped because the plant could not keep up with the clock [s]."""
         self._stop = threading.Event()
@@ -135,9 +134,6 @@ class HardwareEmulator:
         self._error: BaseException | None = None
 
     # --- the devices' side (their asyncio loop, own thread) --------------------------------
-    def _got_setpoints(self, setpoints_mbar: np.ndarray) -> None:
-        self._setpoints_mbar = setpoints_mbar  # one reference: the plant thread takes it whole
-
     async def _serve(self) -> None:
         try:
             await self.terminal.start()
@@ -201,17 +197,17 @@ class HardwareEmulator:
             _log.warning("ignored a fault request: %s", exc)
 
     def _apply_setpoints(self) -> None:
-        setpoints, self._setpoints_mbar = self._setpoints_mbar, None
-        if setpoints is None:
-            return
-        pressure_pa = setpoints[self.channel_valves] / MBAR_PER_PA
+        # Read whole under the terminal's lock every step: a hand-over slot could lose the
+        # last write (the bridge's final zeros) to a race with the device thread.
+        setpoints = self.terminal.setpoints_mbar()
+        pressure_pa = setpoints[self.channel_valves] * PA_PER_MBAR
         gripper = self.festo.gripper_valve
         closed = gripper != NO_GRIPPER and setpoints[gripper] * 2 >= self.festo.gripper_closed_mbar
         self.plant.command(pressure_pa, closed)
 
     def _publish_actuals(self) -> None:
         actual = self.terminal.setpoints_mbar().astype(float)  # valves without a plant: ideal
-        actual[self.channel_valves] = self.plant.pressure_pa * MBAR_PER_PA
+        actual[self.channel_valves] = self.plant.pressure_pa / PA_PER_MBAR
         self.terminal.set_actual_mbar(actual)
 
     def _qtm_poses(self, frame: MocapFrame) -> list[BodyPose]:

@@ -91,3 +91,34 @@ def test_without_a_mount_no_body_is_valid(how: str) -> None:
     out = in_mount_frame(MocapFrame(seq=2, t_ns=2, bodies=bodies))
     assert [b.name for b in out.bodies] == [b.name for b in bodies]
     assert not any(b.valid for b in out.bodies)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    wxyz=st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda v: sum(c * c for c in v) > 0.01),
+    p=st.tuples(*[st.floats(-3.0, 3.0)] * 3),
+)
+def test_any_mount_rotation_is_undone(
+    wxyz: tuple[float, float, float, float], p: tuple[float, float, float]
+) -> None:
+    """Not only turns about the vertical: a mount at any pose gives the origin's poses back."""
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_quat(np.array(wxyz) / np.linalg.norm(wxyz))
+    T[:3, 3] = p
+    moved = in_mount_frame(_frame(T, Q))
+    for got, want in zip(moved.bodies, _frame(np.eye(4), Q).bodies, strict=True):
+        np.testing.assert_allclose(got.position_m, want.position_m, atol=1e-9)
+        np.testing.assert_allclose(
+            matrix_from_quat(np.array(got.wxyz)), matrix_from_quat(np.array(want.wxyz)), atol=1e-9
+        )
+
+
+def test_poses_that_overflow_relative_to_the_mount_are_invalid() -> None:
+    """Finite poses 2e308 m apart have no finite pose relative to each other: invalid, finite."""
+    mount = MocapBody(
+        name="mount", position_m=[-1e308, 0.0, 0.0], wxyz=[0.0, 1.0, 0.0, 0.0], valid=True
+    )
+    tip = MocapBody(name="tip", position_m=[1e308, 0.0, 0.0], wxyz=[1.0, 0.0, 0.0, 0.0], valid=True)
+    out = in_mount_frame(MocapFrame(seq=1, t_ns=1, bodies=[mount, tip]))
+    assert not out.bodies[1].valid
+    assert all(math.isfinite(v) for v in out.bodies[1].position_m + out.bodies[1].wxyz)

@@ -33,7 +33,7 @@ import msgspec
 
 VIEWER_CLIENTS = 4
 PACED_RPS = 1000.0
-"""The issue's load figure: misses are also measured with the requests paced at this rate."""
+"""A steady request rate beside full load: misses are also measured with requests paced at it."""
 CONNECTIONS = 8
 """Concurrent keep-alive connections of the load generator."""
 START_TIMEOUT_S = 60.0

@@ -22,6 +22,7 @@ from webapp.cli.common import (
     stderr,
     zenoh_settings,
 )
+from webapp.core.scheduling import GIL_SWITCH_INTERVAL_S
 
 
 def cmd_bridge_emulate(args: argparse.Namespace) -> int:
@@ -35,8 +36,8 @@ def cmd_bridge_emulate(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="sopra bridge emulate: %(message)s")
     logging.getLogger("pymodbus").setLevel(logging.ERROR)  # it logs every frame it serves
     # The devices answer on their own thread while the plant steps on this one: hand the GIL
-    # over within 0.5 ms, not Python's default 5 ms, so a Modbus answer is not held back.
-    sys.setswitchinterval(5e-4)
+    # over quickly, not after Python's default 5 ms, so a Modbus answer is not held back.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     description = load_description(args.config)
     festo = load_festo_settings(args.config)
     qualisys = load_qualisys_settings(args.config)

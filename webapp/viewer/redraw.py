@@ -156,11 +156,15 @@ class ArmRedrawGate:
 
     def offer(self, q: Array, t_s: float) -> Array | None:
         """The configuration to draw for telemetry `q` stamped `t_s` [s], or None when it
-        is not visibly different from the one drawn last (or not newer than the last one)."""
+        is not visibly different from the one drawn last (or is the same sample again). A
+        stamp older than the last one means the wall clock stepped back: drawn, unfiltered."""
         z = np.asarray(q, dtype=float) * self.weights
         dt = None if self._last_t_s is None else t_s - self._last_t_s
-        if dt is not None and dt <= 0.0:
-            return None  # not newer than what was seen
+        if dt == 0.0:
+            return None  # the same sample again
+        if dt is not None and dt < 0.0:  # the wall clock stepped back: start over
+            self.reset()
+            dt = None
         self._last_t_s = t_s
         if self.filter is not None:
             if dt is None or dt > FILTER_RESET_S:

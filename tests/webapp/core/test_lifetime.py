@@ -1,4 +1,4 @@
-"""`sopra bridge sim --parent-pid` (webapp/lifetime.py): the simulator ends with its parent
+"""`sopra bridge sim --parent-pid` (webapp/core/lifetime.py): the simulator ends with its parent
 even while its main thread is blocked in native code."""
 
 from __future__ import annotations

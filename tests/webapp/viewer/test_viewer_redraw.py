@@ -152,15 +152,15 @@ def test_gate_skips_noise_at_rest_and_follows_a_moving_arm() -> None:
     assert np.mean(moving) >= 0.6
 
 
-def test_gate_draws_first_a_step_and_after_reset_never_older_states() -> None:
-    """The first configuration is drawn, the same one again is not, an older or equal
-    stamp is not; a 5 mm step of the stage is drawn within three ticks and converges;
-    after `reset` the next one is drawn."""
+def test_gate_draws_first_a_step_and_after_reset_or_a_clock_step_back() -> None:
+    """The first configuration is drawn, the same one again is not, nor the same stamp; a
+    5 mm step of the stage is drawn within three ticks and converges; after `reset` the next
+    one is drawn, and so is one stamped earlier (the wall clock stepped back)."""
     gate = ArmRedrawGate(DESCRIPTION)
     dt = 1.0 / DEFAULT_RATE_HZ
     assert gate.offer(REST_Q, 1.0) is not None
     assert gate.offer(REST_Q, 1.0 + dt) is None
-    assert gate.offer(REST_Q + 0.01, 1.0 + dt) is None  # not newer
+    assert gate.offer(REST_Q + 0.01, 1.0 + dt) is None  # the same stamp: the same sample
     step = REST_Q + np.array([5e-3, 0.0, 0.0, 0.0, 0.0])
     drawn = [gate.offer(step, 1.0 + k * dt) for k in range(2, 32)]
     assert any(d is not None for d in drawn[:3])
@@ -168,6 +168,7 @@ def test_gate_draws_first_a_step_and_after_reset_never_older_states() -> None:
     assert abs(last[0] - step[0]) < VISIBLE_M
     gate.reset()
     np.testing.assert_allclose(gate.offer(step, 0.5), step)  # unfiltered, even if older
+    np.testing.assert_allclose(gate.offer(REST_Q, 0.25), REST_Q)  # a clock step back: drawn
 
 
 def test_arm_view_redraws_only_visible_changes_and_the_gripper_on_its_own(
