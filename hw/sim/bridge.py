@@ -142,6 +142,11 @@ class SimBridge:
                     next_mocap += mocap_period
                     if next_mocap < sim_t:
                         next_mocap = sim_t + mocap_period
+                if sim_t >= next_valve:
+                    # On the plant's clock like mocap, so a starved process catches up on
+                    # its valve-state rate too instead of publishing once per late wake-up.
+                    self._publish_valve_state()
+                    next_valve = max(next_valve + valve_period, sim_t - MAX_CATCH_UP_S)
             while not self._fault_requests.empty():
                 fault = self._fault_requests.get()
                 _log.warning("injected fault: %s", fault)
@@ -149,9 +154,6 @@ class SimBridge:
             frames = self.mocap_faults.filter(self.mocap.due(time.time_ns()), time.monotonic_ns())
             for frame in frames:
                 self.link.publish_mocap_frame(frame)
-            if now >= next_valve:
-                self._publish_valve_state()
-                next_valve = max(next_valve + valve_period, now)
             # Sleep to the next plant step; the loop wakes at about 1 kHz.
             wait = sim_t + dt - (time.monotonic() - start)
             if wait > 0:

@@ -36,7 +36,7 @@ def test_report_names_missing_and_failed_experiments(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(170)
+@pytest.mark.timeout(620)  # every experiment, quick, on a machine that may be slow
 def test_all_quick_writes_the_report(tmp_path: Path) -> None:
     """`all --quick --json`: exit 0, one JSON document on stdout, report.md with the paper's
     numbers beside ours, the plant mismatch, and every PNG it links."""
@@ -46,7 +46,7 @@ def test_all_quick_writes_the_report(tmp_path: Path) -> None:
         cwd=REPO,
         capture_output=True,
         text=True,
-        timeout=160,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)

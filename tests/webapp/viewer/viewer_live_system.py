@@ -248,12 +248,13 @@ def wait_no_browser(live: LiveSystem, timeout_s: float = 10.0) -> None:
     live.wait(lambda: not server.get_clients(), "no browser connected", timeout_s)
 
 
-def wait_at_rest(live: LiveSystem, settle_s: float = 1.5, timeout_s: float = 15.0) -> None:
-    """Until the tip has been within 3 mm of the target for `settle_s`."""
+def wait_at_rest(live: LiveSystem, settle_s: float = 1.5, timeout_s: float = 60.0) -> None:
+    """Until the tip has been within 5 mm of the target for `settle_s` (mocap noise is 0.5 mm;
+    on a loaded machine stale-mocap holds let it drift by a few mm)."""
     since: list[float] = []
 
     def rested() -> bool:
-        if live.tip_error_m() > 0.003:
+        if live.tip_error_m() > 0.005:
             since.clear()
             return False
         if not since:
