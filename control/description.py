@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
@@ -247,15 +248,26 @@ def parse_description(data: dict[str, Any]) -> RobotDescription:
     )
 
 
-def load_description(path: str | Path | None = None) -> RobotDescription:
-    """Read and validate a robot description TOML file (default ``urdf/sopra.toml``)."""
+def read_description_document(
+    path: str | Path | None = None,
+    error: Callable[[str, str], DescriptionError] = lambda where, why: DescriptionError(
+        f"{where}: {why}"
+    ),
+) -> dict[str, Any]:
+    """The parsed TOML of a robot description file (default ``urdf/sopra.toml``), unchecked;
+    `error(path, why)` is raised when it cannot be read or is not TOML (the bridges' settings
+    raise their own DescriptionError subclasses)."""
     path = Path(path) if path is not None else DEFAULT_DESCRIPTION_PATH
     try:
         text = path.read_text()
     except OSError as exc:
-        raise DescriptionError(f"{path}: cannot read ({exc.strerror})") from None
+        raise error(str(path), f"cannot read ({exc.strerror})") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise DescriptionError(f"{path}: not valid TOML ({exc})") from None
-    return parse_description(data)
+        raise error(str(path), f"not valid TOML ({exc})") from None
+
+
+def load_description(path: str | Path | None = None) -> RobotDescription:
+    """Read and validate a robot description TOML file (default ``urdf/sopra.toml``)."""
+    return parse_description(read_description_document(path))

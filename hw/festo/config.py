@@ -5,12 +5,11 @@ the register map and its sources are in docs/hardware.md."""
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Final
 
-from control.description import DEFAULT_DESCRIPTION_PATH, DescriptionError
+from control.description import DescriptionError, read_description_document
 
 TABLE: Final = "bridge.festo"
 LAB_CHANNEL_VALVES: Final = (2, 5, 3, 4, 1, 0, 15, 7)
@@ -155,13 +154,7 @@ def parse_festo_settings(document: dict[str, Any]) -> FestoSettings:
 
 def load_festo_settings(path: str | Path | None = None) -> FestoSettings:
     """Read `[bridge.festo]` of a robot description TOML (default `urdf/sopra.toml`)."""
-    path = Path(path) if path is not None else DEFAULT_DESCRIPTION_PATH
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise FestoConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        document = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise FestoConfigError(f"{path}: not valid TOML ({exc})") from None
+    document = read_description_document(
+        path, lambda where, why: FestoConfigError(f"{where}: {why}")
+    )
     return parse_festo_settings(document)

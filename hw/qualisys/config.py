@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Final
 
-from control.description import DEFAULT_DESCRIPTION_PATH, DescriptionError
+from control.description import DescriptionError, read_description_document
 
 LAB_QTM_HOST: Final = "192.168.0.101"
 """The QTM PC of the lab's mobile rack (srl-ethz/mobilerack-interface README, before its
@@ -141,13 +140,7 @@ def qualisys_settings_from_table(table: object, where: str = TABLE) -> QualisysS
 def load_qualisys_settings(path: str | Path | None = None) -> QualisysSettings:
     """Read `[bridge.qualisys]` of a robot description TOML (default ``urdf/sopra.toml``);
     the lab's defaults when the table is absent. Raises QualisysConfigError."""
-    path = Path(path) if path is not None else DEFAULT_DESCRIPTION_PATH
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise QualisysConfigError(str(path), f"cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise QualisysConfigError(str(path), f"not valid TOML ({exc})") from None
+    data = read_description_document(path, QualisysConfigError)
     bridge = data.get("bridge", {})
     if not isinstance(bridge, dict):
         raise QualisysConfigError("bridge", "must be a table")
