@@ -15,7 +15,8 @@ CHILD_STOP_S = 3.0
 """How long a child may take to stop on SIGTERM before it is killed [s]."""
 
 
-def _free_port(host: str) -> int:
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on `host` that was free a moment ago (the child binds it soon after)."""
     with socket.socket() as sock:
         sock.bind((host, 0))
         return int(sock.getsockname()[1])
@@ -38,7 +39,7 @@ def bridge_commands(settings: ServeSettings, parent_pid: int) -> list[list[str]]
         common += ["--config", str(settings.config_path)]
     bridge = [sys.executable, "-m", "webapp.cli", "bridge"]
     if settings.bridges == ("emulate",):
-        modbus, qtm = _free_port("127.0.0.1"), _free_port("127.0.0.1")
+        modbus, qtm = free_port(), free_port()
         return [
             [*bridge, "emulate", *common, "--modbus-port", str(modbus), "--qtm-port", str(qtm)],
             [*bridge, "festo", *common, "--host", "127.0.0.1", "--port", str(modbus)],

@@ -16,7 +16,6 @@ import contextlib
 import logging
 import os
 import pickle
-import socket
 import subprocess
 import sys
 import threading
@@ -32,6 +31,7 @@ from hw.keys import Keys
 from hw.scene import Scene, default_scene
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
+from webapp.core.bridges import free_port
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import FINAL, Task, TaskRunner
 
@@ -51,12 +51,6 @@ class PlantSnapshot(NamedTuple):
     q_p_m: float
     watchdog_vents: int
     """Times the bridge's watchdog vented (commands older than its valve timeout)."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _VentCounter(logging.Handler):
@@ -141,7 +135,7 @@ class LiveCell:
         self.description = description
         self.plant_config = plant_config or PlantConfig()
         self.seed = seed
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.robot_id = robot_id or f"exp{os.getpid()}"
         self.settings = ServeSettings(zenoh_listen=(self.endpoint,), robot=self.robot_id)
         self.scene: Scene = default_scene()

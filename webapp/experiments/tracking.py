@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import os
-import socket
 import subprocess
 import time
 from collections.abc import Callable
@@ -37,7 +36,7 @@ from hw.keys import Keys
 from hw.link import Link
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
-from webapp.core.bridges import bridge_commands, stop_children
+from webapp.core.bridges import bridge_commands, free_port, stop_children
 from webapp.core.control_loop import ControlLoop
 from webapp.core.runtime import ServeSettings
 from webapp.experiments.lockstep import Lockstep, Log
@@ -81,12 +80,6 @@ def run_lockstep(
     return out
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 PATHS = {
     "lockstep": "lockstep in one process, error from the plant's true tip",
     "zenoh": "through Zenoh (sopra bridge sim), error from mocap",
@@ -108,7 +101,7 @@ async def _run_live_async(
     (as `sopra serve --bridges` starts them); the tip from mocap, in the mount frame."""
     loop = asyncio.get_running_loop()
     robot = Robot(description)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(f"tracking{os.getpid()}")
     frames: list[Any] = []
     link = Link(
