@@ -381,7 +381,13 @@ class BridgeLink(_Endpoint):
         validate_valve_state(state, self.n_channels)
         self._put(self.keys.valves_state, encode(state))
 
-    def publish_mocap_frame(self, frame: MocapFrame) -> None:
-        """Validate and send a mocap frame; raise MessageError or LinkError."""
-        validate_mocap_frame(frame)
+    def publish_mocap_frame(self, frame: MocapFrame, *, checked: bool = False) -> None:
+        """Validate and send a mocap frame; raise MessageError or LinkError.
+
+        checked: the frame was built only of checked values, so validating it again is skipped
+        (`hw.qualisys.bridge.frame_from_packet`, whose property test shows every frame it
+        builds passes `validate_mocap_frame`). Receivers validate every frame either way.
+        """
+        if not checked:
+            validate_mocap_frame(frame)
         self._put(self.keys.mocap_frame, encode(frame))

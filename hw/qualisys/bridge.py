@@ -136,10 +136,12 @@ def frame_from_packet(
 ) -> MocapFrame:
     """The wire frame of a QTM data packet's 6D component.
 
-    wire_names: the wire name of each QTM body in packet order (None: not published);
-    seq, t_ns: the frame's counter and the bridge's stamp [ns]. QTM's frame number and
-    timestamp [µs] go beside them. Raises PacketMismatchError when the packet has no 6D
-    component, a truncated one, or another number of bodies than `wire_names`.
+    wire_names: the wire name of each QTM body in packet order (None: not published; the others
+    non-empty and unique, as `wire_names_for` gives); seq, t_ns: the frame's counter and the
+    bridge's stamp [ns], in [0, 2**63). QTM's frame number and timestamp [µs] go beside them.
+    The frame passes `validate_mocap_frame` for any packet bytes (checked as it is built), so
+    the bridge publishes it without validating it twice. Raises PacketMismatchError when the
+    packet has no 6D component, a truncated one, or another number of bodies than `wire_names`.
     """
     position = packet.components.get(_6D)
     if position is None:
@@ -447,7 +449,7 @@ class QualisysBridge:
         self._last_packet_s = time.monotonic()
         try:
             frame = frame_from_packet(packet, names, self._seq, t_ns)
-            link.publish_mocap_frame(frame)
+            link.publish_mocap_frame(frame, checked=True)  # valid as built: skip a second check
         except PacketMismatchError as exc:
             self.stats.dropped_packets += 1
             self._names = None  # until the bodies are read again

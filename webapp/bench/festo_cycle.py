@@ -71,7 +71,8 @@ class FestoCycleBench:
                 f"  bare    p50 {self.baseline_p50:8.0f} µs   p99 {self.baseline_p99:8.0f} µs"
                 f"   ratio p50 {self.ratio_p50:.2f} (goal ≤ 1.3)",
                 f"  sustained {self.rate_hz:g} Hz for {self.run_s:g} s: {self.ticks} ticks "
-                f"({achieved_hz:.1f} Hz), late {self.late_fraction:.2%}, skipped {self.skipped}; "
+                f"({achieved_hz:.1f} Hz), late {self.late_fraction:.2%} "
+                f"({round(self.late_fraction * self.ticks)}), skipped {self.skipped}; "
                 f"the machine's floor beside it {self.floor_fraction:.2%} (goal: late ≤ floor "
                 f"+ 0.1 point)",
             ]
@@ -171,7 +172,7 @@ async def _sustained(
 
 
 def bench_festo_cycle(
-    cycles: int = 2000, seconds: float = 5.0, rate_hz: float = 200.0
+    cycles: int = 2000, seconds: float = 30.0, rate_hz: float = 200.0
 ) -> FestoCycleBench:
     """Time `cycles` bridge cycles and as many bare ones, then run the bridge at `rate_hz`
     for `seconds`; against an emulator child process on loopback."""

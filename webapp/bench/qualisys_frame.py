@@ -2,13 +2,14 @@
 qtm-rt decoding of the same packet, in one run.
 
 Ours: the packet's bytes → `QRTPacket` (what qtm-rt's receiver builds before the bridge's
-on_packet) → `frame_from_packet` → `BridgeLink.publish_mocap_frame` (validate, encode, put),
-the bridge's own path (hw/qualisys/bridge.py). Baseline: `QRTPacket(bytes).get_6d()`, qtm-rt
-decoding the same bytes. The packet is the emulator's (hw/sim/qtm_packets.py) for the arm's
-four bodies at a random q. Samples alternate between the two so both see the same load; the
-link's peer is isolated (publishing to nobody, as the Festo bench). Beside: the conversion
-alone, the publish alone, and the whole path to a subscribing peer over loopback TCP, paced
-at about 1 kHz (a put that reaches a socket costs a write).
+on_packet) → `frame_from_packet` (which checks every value as it builds the frame) →
+`BridgeLink.publish_mocap_frame` (encode, put), the bridge's own path (hw/qualisys/bridge.py).
+Baseline: `QRTPacket(bytes).get_6d()`, qtm-rt decoding the same bytes. The packet is the
+emulator's (hw/sim/qtm_packets.py) for the arm's four bodies at a random q. Samples alternate
+between the two so both see the same load; the link's peer is isolated (publishing to nobody,
+as the Festo bench). Beside: the conversion alone, the publish alone, and the whole path to a
+subscribing peer over loopback TCP, paced at about 1 kHz (a put that reaches a socket costs a
+write).
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ class QualisysFrameBench:
     """One packet → frame → Zenoh put [µs] beside qtm-rt's decoding of it."""
 
     p50: float
-    """Median of packet bytes → QRTPacket → frame → validated, encoded, put [µs]."""
+    """Median of packet bytes → QRTPacket → checked frame → encoded, put [µs]."""
     p99: float
     baseline_p50: float
     """Median of `QRTPacket(bytes).get_6d()` on the same bytes [µs]."""
@@ -48,7 +49,7 @@ class QualisysFrameBench:
     convert_p50: float
     """Median of QRTPacket + `frame_from_packet` alone [µs]."""
     publish_p50: float
-    """Median of `publish_mocap_frame` alone (validate, encode, put) [µs]."""
+    """Median of `publish_mocap_frame` alone (encode, put) [µs]."""
     peer_p50: float
     """Median of the whole path with a subscribing peer on loopback TCP [µs]."""
     peer_p99: float
@@ -114,7 +115,7 @@ def bench_qualisys_frame(frames: int = 20_000, peer_frames: int = 2_000) -> Qual
 
     def ours() -> None:
         nonlocal seq
-        link.publish_mocap_frame(frame_from_packet(QRTPacket(raw), names, seq, seq))
+        link.publish_mocap_frame(frame_from_packet(QRTPacket(raw), names, seq, seq), checked=True)
         seq += 1
 
     def bare() -> None:
@@ -133,7 +134,7 @@ def bench_qualisys_frame(frames: int = 20_000, peer_frames: int = 2_000) -> Qual
                 samples[kind].append((time.perf_counter_ns() - t0) / 1e3)
         convert = _time(lambda: frame_from_packet(QRTPacket(raw), names, 0, 0), frames // 4)
         frame = frame_from_packet(QRTPacket(raw), names, 0, 0)
-        publish = _time(lambda: link.publish_mocap_frame(frame), frames // 4)
+        publish = _time(lambda: link.publish_mocap_frame(frame, checked=True), frames // 4)
     finally:
         link.close()
     peer = _peer_run(raw, names, peer_frames)
@@ -187,7 +188,7 @@ def _peer_run(raw: bytes, names: tuple[str | None, ...], n: int) -> tuple[float,
         samples = []
         for i in range(n):
             t0 = time.perf_counter_ns()
-            link.publish_mocap_frame(frame_from_packet(QRTPacket(raw), names, i, i))
+            link.publish_mocap_frame(frame_from_packet(QRTPacket(raw), names, i, i), checked=True)
             samples.append((time.perf_counter_ns() - t0) / 1e3)
             time.sleep(0.001)
         time.sleep(0.5)  # the last ones in flight

@@ -115,8 +115,11 @@ def run_bench(
     if "festo" in only:
         from webapp.bench.festo_cycle import bench_festo_cycle
 
-        say("Festo bridge cycle (FC16 + FC03) beside bare pymodbus, then 5 s at 200 Hz…")
-        festo = bench_festo_cycle()
+        # 3 × the loop's window: at 200 Hz, 5 s are 1000 ticks, where one late tick is the
+        # whole 0.1-point margin of the goal.
+        festo_s = 3 * loop_seconds
+        say(f"Festo bridge cycle (FC16 + FC03) beside bare pymodbus, then {festo_s:g} s at 200 Hz…")
+        festo = bench_festo_cycle(seconds=festo_s)
         out["festo_cycle_us"] = dataclasses.asdict(festo)
     if "qualisys" in only:
         from webapp.bench.qualisys_frame import bench_qualisys_frame

@@ -9,8 +9,10 @@ import asyncio
 import dataclasses
 import io
 import logging
+import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -184,6 +186,86 @@ def test_a_signal_writes_zeros_then_exits_0(sig: signal.Signals, tmp_path: Path)
             await terminal.stop()
 
     asyncio.run(main())
+
+
+def test_a_parent_killed_with_sigkill_still_gets_zeros_written(tmp_path: Path) -> None:
+    """`--parent-pid` as `sopra serve` starts it: the parent dies by kill -9 (no chance to stop
+    its children) while the bridge holds pressures; the bridge writes zeros and exits on its
+    own, without waiting for its watchdog (it gets SIGTERM when the parent dies)."""
+    setpoint = [25000.0] * 6 + [0.0, 100000.0]
+
+    async def main() -> None:
+        terminal = FestoTerminal(LAB, tau_s=0.005)
+        await terminal.start()
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        link = Link(ZenohSettings.server(endpoint), KEYS, N, asyncio.get_running_loop())
+        link.start()
+        pid_path = tmp_path / "bridge.pid"
+        err_path = tmp_path / "bridge.pid.err"
+        args = ["--host", "127.0.0.1", "--port", str(terminal.port), "--zenoh-connect", endpoint]
+        # The parent: starts the bridge with its own pid as --parent-pid, then only waits.
+        parent_code = (
+            "import os, subprocess, sys, time\n"
+            "cmd = sys.argv[2:] + ['--parent-pid', str(os.getpid())]\n"
+            "with open(sys.argv[1] + '.err', 'wb') as err:\n"
+            "    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,"
+            " stderr=err)\n"
+            "open(sys.argv[1], 'w').write(str(p.pid))\n"
+            "time.sleep(600)\n"
+        )
+        parent = subprocess.Popen(
+            [sys.executable, "-c", parent_code, str(pid_path), *BRIDGE_FESTO, *args], cwd=REPO
+        )
+        bridge_pid: int | None = None
+        try:
+            seq = 0
+            deadline = time.monotonic() + 60.0  # a loaded machine starts it slowly
+            while not terminal.setpoints_mbar().any():
+                assert time.monotonic() < deadline, err_path.read_text()
+                seq += 1
+                link.publish_valve_command(
+                    ValveCommand(
+                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
+                    )
+                )
+                await asyncio.sleep(0.01)
+            bridge_pid = int(pid_path.read_text())
+            parent.kill()
+            parent.wait(5)
+            # Keep commanding: the zeros must come from the parent's death, not the watchdog.
+            deadline = time.monotonic() + 30.0
+            while _alive(bridge_pid) and time.monotonic() < deadline:
+                seq += 1
+                link.publish_valve_command(
+                    ValveCommand(
+                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
+                    )
+                )
+                await asyncio.sleep(0.01)
+            err = err_path.read_text()
+            assert not _alive(bridge_pid), err
+            writes = [r for r in terminal.requests if r.function_code == 16]
+            assert writes[-1].values == (0,) * 16, err
+            assert "zeros written" in err, err
+        finally:
+            if parent.poll() is None:
+                parent.kill()
+                parent.wait(5)
+            if bridge_pid is not None and _alive(bridge_pid):
+                os.kill(bridge_pid, signal.SIGKILL)
+            link.close()
+            await terminal.stop()
+
+    asyncio.run(main())
+
+
+def _alive(pid: int) -> bool:
+    """Whether `pid` runs (an orphan is reaped by init, so a zombie does not linger long)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
 
 
 def test_the_command_line_exits_2_on_a_map_the_terminal_refuses(tmp_path: Path) -> None:

@@ -144,3 +144,29 @@ def test_estimator_recovers_q_from_noise_free_emulated_frames() -> None:
         wire = decode_mocap_frame(encode(frame))
         q_est = configuration_from_bodies(DESCRIPTION, estimator_bodies(wire))
         np.testing.assert_allclose(q_est, q, atol=1e-6, rtol=0)
+
+
+_QTM_FLOAT = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    bodies=st.lists(st.lists(_QTM_FLOAT, min_size=12, max_size=12), min_size=1, max_size=6),
+    frame_number=st.integers(0, 2**32 - 1),
+    timestamp_us=st.integers(0, 2**63 - 1),
+    rotations=st.lists(st.integers(0, 2**31), min_size=6, max_size=6),
+)
+def test_every_frame_built_from_any_packet_passes_validation(
+    bodies: list[list[float]], frame_number: int, timestamp_us: int, rotations: list[int]
+) -> None:
+    """The bridge publishes its frames unvalidated (`checked=True`): whatever floats QTM sends
+    (NaN, inf, huge, not a rotation; half of the bodies a real rotation), the frame passes."""
+    for i, seed in enumerate(rotations[: len(bodies)]):
+        if seed % 2:  # a real rotation, so the valid branch is exercised as often
+            R = exp_so3(np.random.default_rng(seed).normal(size=3))
+            bodies[i][3:] = column_major(R)
+    names = tuple(f"body{i}" for i in range(len(bodies)))
+    packet = QRTPacket(data_packet(timestamp_us, frame_number, bodies)[8:])
+    frame = frame_from_packet(packet, names, 7, 123)
+    validate_mocap_frame(frame)
+    assert decode_mocap_frame(encode(frame)) == frame
