@@ -88,6 +88,7 @@ class FestoTerminal:
         self._server: ModbusTcpServer | None = None
         self._thawed = asyncio.Event()
         self._thawed.set()
+        self._busy_answers = 0
 
     # --- the device --------------------------------------------------------------------
     def _device(self) -> SimDevice:
@@ -121,6 +122,10 @@ class FestoTerminal:
         if function_code not in SUPPORTED_FUNCTION_CODES:
             return ExcCodes.ILLEGAL_FUNCTION
         await self._thawed.wait()
+        with self._lock:
+            if self._busy_answers > 0:
+                self._busy_answers -= 1
+                return ExcCodes.DEVICE_BUSY
         s = self.settings
         if set_values is not None and function_code in (6, 16, 23):
             first = s.out_wire_address
@@ -202,6 +207,12 @@ class FestoTerminal:
     def thaw(self) -> None:
         """Answer again (the held requests are answered late)."""
         self._thawed.set()
+
+    def busy(self, answers: int) -> None:
+        """Answer the next `answers` requests with Modbus exception 6 (device busy), storing
+        nothing, as a bus module does while it is occupied (any thread)."""
+        with self._lock:
+            self._busy_answers = answers
 
     # --- state ---------------------------------------------------------------------------
     def setpoints_mbar(self) -> NDArray[np.int64]:

@@ -292,6 +292,33 @@ def test_a_hung_terminal_is_declared_lost_after_two_missed_answers() -> None:
     asyncio.run(main())
 
 
+def test_a_busy_answer_is_a_missed_answer_not_a_wrong_map() -> None:
+    """Exception 6 (device busy) once: a missed answer (a fault on that tick's state), the
+    token stays and the next answer clears it; busy for longer: lost like a silent terminal
+    (not exit 2: the map is right), then back when it answers again."""
+
+    async def main() -> None:
+        async with rig() as r:
+
+            def busy_faults() -> list[int]:
+                return [i for i, (s, _) in enumerate(r.states) if "device busy" in (s.fault or "")]
+
+            await up(r)
+            r.terminal.busy(1)
+            await wait_until(busy_faults, "a state naming the busy answer")
+            first = busy_faults()[0]
+            await wait_until(lambda: len(r.states) > first + 5, "states after it")
+            assert r.link.valves_alive and not r.task.done()
+            assert not any("device busy" in (s.fault or "") for s, _ in r.states[-3:])
+            r.terminal.busy(1_000_000)
+            await wait_until(lambda: not r.link.valves_alive, "the token gone")
+            assert not r.task.done()
+            r.terminal.busy(0)
+            await wait_until(lambda: r.link.valves_alive, "the token back", 5.0)
+
+    asyncio.run(main())
+
+
 def test_started_before_the_terminal_it_keeps_trying_then_comes_up() -> None:
     """No terminal at start: faulted state, no token, retrying; once it listens: up, zeros."""
 
