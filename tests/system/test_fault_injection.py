@@ -306,29 +306,90 @@ def _no_holds(log: Log) -> None:
 # --- the bridge dies -----------------------------------------------------------------------
 
 
+_TOKEN_HOLDER = """
+import sys, time, zenoh
+config = zenoh.Config()
+config.insert_json5("mode", '"peer"')
+config.insert_json5("scouting/multicast/enabled", "false")
+config.insert_json5("connect/endpoints", '["' + sys.argv[1] + '"]')
+session = zenoh.open(config)
+token = session.liveliness().declare_token(sys.argv[2])
+print("ready", flush=True)
+time.sleep(600)
+"""
+
+
+class TokenHolder:
+    """A bare Zenoh process holding one liveliness token, connected to the server's endpoint,
+    and the test's own liveliness subscriber to it: Zenoh's own time to see a killed process's
+    token gone on this machine, at this moment (the baseline of the bridge-lost bound)."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.key = f"{KEYS.prefix}/baseline/token"
+        self.gone_ns: int | None = None
+        self.session = open_session(ZenohSettings(connect=(endpoint,)))
+        self._present = threading.Event()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.gone_ns = time.monotonic_ns()
+            else:
+                self._present.set()
+
+        self.subscriber = self.session.liveliness().declare_subscriber(self.key, on_token)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _TOKEN_HOLDER, endpoint, self.key],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None and self.proc.stdout.readline() == "ready\n"
+        assert self._present.wait(30), "the baseline token never appeared"
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.subscriber.undeclare()
+        self.session.close()
+
+
 def test_killed_bridge_latches_and_pauses_the_task(served: Served) -> None:
-    """SIGKILL the bridge during a task: 'valve bridge lost' latched within 300 ms, the arm
-    vented, the task paused (status running, progress says why); a new bridge and a reset
-    resume it; then it is cancelled."""
+    """SIGKILL the bridge during a task: 'valve bridge lost' latched within 300 ms beyond the
+    time Zenoh itself takes here to see a killed process's token gone (a bare token holder
+    killed at the same moment), the arm vented, the task paused (status running, progress
+    says why); a new bridge and a reset resume it; then it is cancelled."""
     bridge = served.start_bridge()
     runner = served.runner
     runtime = served.runtime
     assert runner is not None and runtime is not None
-    task = served.call(lambda: runner.submit("trajectory", {"shape": "circle"}))
-    wait_for(lambda: task.status == TaskStatus.running and "moving" in task.progress, 30, "run")
-    time.sleep(0.3)
-    t_kill = bridge.kill()
-    wait_for(lambda: VALVES_LOST in served.control.faults, 2.0, "the valve-lost fault")
-    wait_for(lambda: task.progress.startswith("paused"), 1.0, "the task to pause")
-    t_paused = (time.monotonic_ns() - t_kill) * 1e-9
+    holder = TokenHolder(served.endpoint)
+    try:
+        task = served.call(lambda: runner.submit("trajectory", {"shape": "circle"}))
+        wait_for(lambda: task.status == TaskStatus.running and "moving" in task.progress, 30, "run")
+        time.sleep(0.3)
+        t_kill = time.monotonic_ns()
+        holder.proc.send_signal(signal.SIGKILL)
+        bridge.proc.send_signal(signal.SIGKILL)
+        bridge.proc.wait(5)
+        wait_for(lambda: VALVES_LOST in served.control.faults, 5.0, "the valve-lost fault")
+        wait_for(lambda: task.progress.startswith("paused"), 1.0, "the task to pause")
+        t_paused = (time.monotonic_ns() - t_kill) * 1e-9
+        wait_for(lambda: holder.gone_ns is not None, 5.0, "the baseline token gone")
+        assert holder.gone_ns is not None
+        zenoh_s = (holder.gone_ns - t_kill) * 1e-9
+    finally:
+        holder.close()
     time.sleep(0.8)
     log = served.faults_since(t_kill)
     report("bridge killed", log)
     lost = [t for t, text, raised in log if raised and text == VALVES_LOST]
     print(
-        f"bridge killed: valves lost {lost[0] * 1e3:.0f} ms, task paused ≤ {t_paused * 1e3:.0f} ms"
+        f"bridge killed: valves lost {lost[0] * 1e3:.0f} ms, task paused ≤ {t_paused * 1e3:.0f} "
+        f"ms; a bare token's loss seen after {zenoh_s * 1e3:.0f} ms"
     )
-    assert lost and lost[0] <= 0.3  # ~15 ms on an idle machine; Zenoh's threads when loaded
+    # ~15 ms on an idle machine; under load Zenoh's own threads are what is slow.
+    assert lost and lost[0] <= 0.3 + zenoh_s
     assert served.control.mode == "safe"
     assert served.control.last_command.pressure_pa == [0.0] * 8
     assert task.status == TaskStatus.running
