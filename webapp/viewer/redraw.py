@@ -146,6 +146,8 @@ class ArmRedrawGate:
         self.filter = OneEuroFilter() if smoothing else None
         self._drawn: Array | None = None
         self._last_t_s: float | None = None
+        self.restarts = 0
+        """Times the filter started over (a telemetry gap, the clock stepping back)."""
 
     def reset(self) -> None:
         """Forget the filter and the drawn configuration: the next offer is drawn."""
@@ -164,10 +166,12 @@ class ArmRedrawGate:
             return None  # the same sample again
         if dt is not None and dt < 0.0:  # the wall clock stepped back: start over
             self.reset()
+            self.restarts += 1
             dt = None
         self._last_t_s = t_s
         if self.filter is not None:
             if dt is None or dt > FILTER_RESET_S:
+                self.restarts += dt is not None
                 self.filter.reset()
             z = self.filter(z, max(dt, FILTER_MIN_DT_S) if dt is not None else 0.0)
         if self._drawn is None or displacement_bound_m(z - self._drawn) >= self.visible_m:

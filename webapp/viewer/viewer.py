@@ -174,8 +174,9 @@ class Viewer:
 
     def stats(self) -> dict[str, Any]:
         """Redraw counts and rate [Hz] over the last 2 s, per-redraw wall and CPU time [ms],
-        redraws avoided because the arm did not move visibly (`skipped_invisible`), ticks
-        with no browser (`idle_ticks`) and the update thread's CPU time so far [s]."""
+        redraws avoided because the arm did not move visibly (`skipped_invisible`), restarts
+        of the redraw filter after telemetry gaps (`filter_restarts`), ticks with no browser
+        (`idle_ticks`) and the update thread's CPU time so far [s]."""
         now = time.monotonic()
         recent = [t for t in list(self._redraws) if now - t <= STATS_WINDOW_S]
 
@@ -191,6 +192,7 @@ class Viewer:
             "redraws": arm.updates if arm is not None else 0,
             "redraw_rate_hz": len(recent) / STATS_WINDOW_S,
             "skipped_invisible": arm.skipped if arm is not None else 0,
+            "filter_restarts": arm.gate.restarts if arm is not None else 0,
             "ticks": self.ticks,
             "idle_ticks": self.idle_ticks,
             "update_ms": pct(self._update_s),

@@ -21,6 +21,7 @@ from webapp.viewer.arm_mesh import ArmMesh
 from webapp.viewer.arm_view import ArmView
 from webapp.viewer.redraw import (
     DEFAULT_RATE_HZ,
+    FILTER_RESET_S,
     VISIBLE_M,
     ArmRedrawGate,
     OneEuroFilter,
@@ -166,9 +167,14 @@ def test_gate_draws_first_a_step_and_after_reset_or_a_clock_step_back() -> None:
     assert any(d is not None for d in drawn[:3])
     last = [d for d in drawn if d is not None][-1]
     assert abs(last[0] - step[0]) < VISIBLE_M
+    assert gate.restarts == 0
     gate.reset()
     np.testing.assert_allclose(gate.offer(step, 0.5), step)  # unfiltered, even if older
+    assert gate.restarts == 0  # a reset is asked for, not a restart
     np.testing.assert_allclose(gate.offer(REST_Q, 0.25), REST_Q)  # a clock step back: drawn
+    assert gate.restarts == 1
+    gate.offer(REST_Q, 0.25 + 2 * FILTER_RESET_S)  # a telemetry gap: the filter starts over
+    assert gate.restarts == 2
 
 
 def test_arm_view_redraws_only_visible_changes_and_the_gripper_on_its_own(

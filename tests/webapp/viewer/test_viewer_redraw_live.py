@@ -105,33 +105,57 @@ def test_no_browser_no_work_and_a_browser_that_connects_is_redrawn_at_once(
     assert latency_s <= bound_s
 
 
+REST_WINDOWS = 5
+"""Windows of 3 s tried for one in which the arm truly rests: no stale-mocap hold moved it and
+no telemetry gap restarted the filter (on a loaded machine both happen, and the gate then
+rightly redraws real motion); the assertions hold on the first such window."""
+
+
+@pytest.mark.timeout(180)  # the rest and up to REST_WINDOWS windows on a loaded machine
 def test_a_resting_arm_is_redrawn_far_below_the_rate(live: LiveSystem) -> None:
     """At rest, mocap noise changes the estimate on every frame; the browser gets an arm
     redraw on at most a third of the ticks that had new telemetry, the rest are counted as
     `skipped_invisible`."""
     viewer = live.viewer
     assert viewer is not None
+    control = live.runtime.control
+    assert control is not None
     live.run(live.runtime.set_target(live.home))
     wait_at_rest(live)
 
-    async def scenario() -> tuple[int, float, Stats, Stats]:
+    async def scenario() -> list[tuple[int, float, Stats, Stats, int]]:
+        windows = []
         async with BrowserClient(port(live)) as a:
             await a.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
             await asyncio.sleep(0.5)  # past the redraw on connecting
-            t0, before = time.monotonic(), viewer.stats()
-            await asyncio.sleep(3.0)
-            t1, after = time.monotonic(), viewer.stats()
-            return len(arm_vertex_updates(a.received, t0, t1)), t1 - t0, before, after
+            for _ in range(REST_WINDOWS):
+                t0, before, holds0 = time.monotonic(), viewer.stats(), control.stats.stale_holds
+                await asyncio.sleep(3.0)
+                t1, after, holds1 = time.monotonic(), viewer.stats(), control.stats.stale_holds
+                received = len(arm_vertex_updates(a.received, t0, t1))
+                windows.append((received, t1 - t0, before, after, holds1 - holds0))
+                if holds1 == holds0 and after["filter_restarts"] == before["filter_restarts"]:
+                    break
+        return windows
 
-    received, seconds, before, after = asyncio.run(scenario())
+    windows = asyncio.run(scenario())
+    for received, seconds, before, after, holds in windows:
+        redraws = after["redraws"] - before["redraws"]
+        skipped = after["skipped_invisible"] - before["skipped_invisible"]
+        restarts = after["filter_restarts"] - before["filter_restarts"]
+        print(
+            f"\narm at rest: {received / seconds:.1f} arm-mesh updates/s received, "
+            f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s "
+            f"(rate {viewer.rate_hz:g} Hz, tip error {live.tip_error_m() * 1e3:.1f} mm); "
+            f"{holds} stale holds, {restarts} filter restarts in the window"
+        )
+    received, seconds, before, after, holds = windows[-1]
+    assert holds == 0 and after["filter_restarts"] == before["filter_restarts"], (
+        f"the arm never rested for 3 s in {REST_WINDOWS} windows"
+    )
     redraws = after["redraws"] - before["redraws"]
     skipped = after["skipped_invisible"] - before["skipped_invisible"]
     fresh = redraws + skipped
-    print(
-        f"\narm at rest: {received / seconds:.1f} arm-mesh updates/s received, "
-        f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s "
-        f"(rate {viewer.rate_hz:g} Hz, tip error {live.tip_error_m() * 1e3:.1f} mm)"
-    )
     assert fresh >= 0.3 * viewer.rate_hz * seconds  # telemetry was there to draw
     assert redraws <= fresh / 3
     assert received <= redraws + 1
