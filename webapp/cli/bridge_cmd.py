@@ -8,10 +8,12 @@ from hw.session import DEFAULT_ENDPOINT
 from webapp.cli import bridge_emulate, bridge_festo, bridge_qualisys
 from webapp.cli.common import (
     UsageError,
+    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
     add_plant_flags,
     add_zenoh_flags,
+    bridge_scheduling,
     end_with_parent,
     plant_config,
     robot_keys,
@@ -40,7 +42,9 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    bridge = SimBridge(description, zenoh_settings(args), robot_keys(args), plant, settings)
+    zenoh, keys = zenoh_settings(args), robot_keys(args)  # bad flags: exit 2 before starting
+    bridge_scheduling(args, "sopra bridge sim")  # before any thread starts: they inherit it
+    bridge = SimBridge(description, zenoh, keys, plant, settings)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: bridge.stop())
     endpoints = ", ".join(bridge.link.settings.connect) or "nothing"
@@ -75,6 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     add_parent_pid_flag(p)
+    add_bridge_realtime_flag(p)
     add_plant_flags(p)
     p.add_argument(
         "--fault-injection",

@@ -12,10 +12,12 @@ import sys
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
+    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
     add_plant_flags,
     add_zenoh_flags,
+    bridge_scheduling,
     end_with_parent,
     plant_config,
     robot_keys,
@@ -57,6 +59,7 @@ def cmd_bridge_emulate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     fault_link = (zenoh_settings(args), robot_keys(args)) if args.fault_injection else None
+    bridge_scheduling(args, "sopra bridge emulate")  # before any thread starts: they inherit it
     emulator = HardwareEmulator(description, festo, qualisys, plant, settings, None, fault_link)
     try:
         modbus_port, qtm_port = emulator.start_devices()
@@ -112,6 +115,7 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
         "(default 0.8 -0.5 1.6 30)",
     )
     add_parent_pid_flag(p)
+    add_bridge_realtime_flag(p)
     add_plant_flags(p)
     p.add_argument(
         "--fault-injection",

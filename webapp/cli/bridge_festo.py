@@ -11,9 +11,11 @@ import signal
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
+    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
     add_zenoh_flags,
+    bridge_scheduling,
     end_with_parent,
     robot_keys,
     stderr,
@@ -86,6 +88,7 @@ def cmd_bridge_festo(args: argparse.Namespace) -> int:
             f"watchdog {settings.watchdog_s * 1e3:g} ms"
         )
         stderr(format_map(settings, description))
+        bridge_scheduling(args, "sopra bridge festo")
     code = run(settings, zenoh, keys, description=description, dry_run=args.dry_run)
     if not args.dry_run:
         stderr(f"sopra bridge festo: stopped (exit code {code})")
@@ -102,6 +105,7 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
     )
     add_common(p)
     add_parent_pid_flag(p)
+    add_bridge_realtime_flag(p)
     # As `sopra bridge sim`: a local listening port lets monitors on this machine reach it.
     add_zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0")
     p.add_argument(

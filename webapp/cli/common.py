@@ -54,6 +54,25 @@ def add_realtime_flag(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_bridge_realtime_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="run under normal scheduling (by default the bridge asks the OS for SCHED_FIFO "
+        "below the server's loop, which needs root or CAP_SYS_NICE, and runs normally without)",
+    )
+
+
+def bridge_scheduling(args: argparse.Namespace, prog: str) -> str:
+    """Put this bridge process (every thread it starts after) under SCHED_FIFO
+    `BRIDGE_PRIORITY` unless `--no-realtime`; say which scheduling it runs under."""
+    from webapp.core.scheduling import NOT_ASKED, raise_process_priority
+
+    label = NOT_ASKED if args.no_realtime else raise_process_priority()
+    stderr(f"{prog}: {label}")
+    return label
+
+
 def add_zenoh_flags(
     parser: argparse.ArgumentParser, connect: str | None, listen: str | None
 ) -> None:

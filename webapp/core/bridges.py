@@ -33,6 +33,8 @@ def bridge_commands(settings: ServeSettings, parent_pid: int) -> list[list[str]]
         raise ValueError("the bridges need the server to listen (--zenoh-listen)")
     endpoint = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
     common = ["--robot", settings.robot, "--zenoh-connect", endpoint]
+    if not settings.realtime:
+        common.append("--no-realtime")
     if sys.platform.startswith("linux"):  # PR_SET_PDEATHSIG; elsewhere SIGTERM stops them
         common += ["--parent-pid", str(parent_pid)]
     if settings.config_path is not None:

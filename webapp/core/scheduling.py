@@ -14,6 +14,10 @@ Waking on time is not running on time: the woken thread also needs the GIL, and 
 its holder to let go only after the switch interval; the loop's run shortens it
 (`quick_gil_hand_over`).
 
+The bridges (`sopra bridge sim|emulate|festo|qualisys`) run under SCHED_FIFO `BRIDGE_PRIORITY`,
+the whole process, unless `--no-realtime`: they are the hardware's side of the wire, whose
+ticks and frames must not queue behind normal processes either.
+
 The Zenoh threads of the loop's process get SCHED_FIFO too, below the loop: their callbacks
 take the GIL to decode mocap and valve state, and a normal thread preempted while holding it
 (by the bridge process, say) would stall the loop behind it — priority inversion through the
@@ -28,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import threading
 from collections.abc import Callable, Iterator
 
 NOT_ASKED = "SCHED_OTHER (real-time scheduling not asked for)"
@@ -37,6 +42,11 @@ CONTROL_PRIORITY = 49
 network interrupts that bring mocap in can still preempt it."""
 LINK_PRIORITY = 10
 """SCHED_FIFO priority of the Zenoh threads in the loop's process (below the loop)."""
+BRIDGE_PRIORITY = 5
+"""SCHED_FIFO priority of a bridge process, all its threads (`sopra bridge …`): ahead of every
+normal process, so a valve bridge keeps its tick and a mocap bridge relays frames on a
+loaded machine, yet below the server's loop and link on a machine that runs both. A bridge
+sleeps between ticks and frames; the kernel's real-time throttling bounds a runaway one."""
 GIL_SWITCH_INTERVAL_S = 1e-4
 """How long a thread that wants the GIL waits before the holder is asked to let go [s]. The
 kernel wakes the loop's thread on time; Python's default (5 ms) would then keep it waiting
@@ -82,6 +92,22 @@ def raise_thread_priority(
             os.sched_setscheduler(0, *previous)
 
     return f"SCHED_FIFO {priority}", restore
+
+
+def raise_process_priority(priority: int = BRIDGE_PRIORITY) -> str:
+    """Put every thread of this process under SCHED_FIFO `priority` if permitted, those it
+    creates later too (inherited), including threads libraries started at import (numpy's
+    BLAS pool); the label, as `raise_thread_priority`'s. For a process that runs to its end
+    so (a bridge): nothing is restored."""
+    label, _restore = raise_thread_priority(priority, inherited=True)
+    if not label.startswith("SCHED_FIFO"):
+        return label
+    for tid in (
+        int(t) for t in os.listdir("/proc/self/task") if int(t) != threading.get_native_id()
+    ):
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    return label
 
 
 @contextlib.contextmanager

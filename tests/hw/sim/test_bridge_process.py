@@ -465,7 +465,12 @@ def test_sigterm_stops_a_bridge_that_cannot_reach_its_server(
 ) -> None:
     """SIGTERM ends a bridge still retrying its connection, with exit code 0."""
     proc = spawn_bridge("--zenoh-connect", endpoint)  # nobody listens: it keeps retrying
-    time.sleep(1.0)
+    # Its start line follows its signal handlers (a loaded machine takes seconds to get there).
+    deadline = time.monotonic() + 60.0
+    while "sopra bridge sim: robot" not in proc.stderr():
+        assert proc.alive() and time.monotonic() < deadline, proc.stderr()
+        time.sleep(0.05)
+    time.sleep(0.5)  # retrying by now
     assert proc.alive()
     assert proc.stop() == 0, proc.stderr()
     assert not proc.alive()

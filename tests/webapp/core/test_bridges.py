@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+from sopra_test_support import BridgeProcess
 
 from webapp.core.bridges import bridge_commands, describe_bridges
 from webapp.core.runtime import BRIDGE_SETS, ServeSettings
+from webapp.core.scheduling import BRIDGE_PRIORITY, NOT_ASKED
 
 ENDPOINT = "tcp/127.0.0.1:17001"
 
@@ -35,6 +39,9 @@ def test_each_set_starts_its_bridges_on_the_servers_wire(bridges: tuple[str, ...
         assert _flag(argv, "--config") == "arm.toml"
         if sys.platform.startswith("linux"):
             assert _flag(argv, "--parent-pid") == "4242"
+        assert "--no-realtime" not in argv  # they ask for SCHED_FIFO, as the server does
+    for argv in bridge_commands(_settings(bridges, realtime=False), parent_pid=4242):
+        assert "--no-realtime" in argv  # `sopra serve --no-realtime` passes it on
     if bridges == ("emulate",):
         emulate, festo, qualisys = argvs
         assert _flag(festo, "--port") == _flag(emulate, "--modbus-port")
@@ -73,3 +80,36 @@ def test_the_command_line_refuses_a_bad_bridge_set(args: list[str], says: str) -
     )
     assert done.returncode == 2, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and says in done.stderr
+
+
+@pytest.mark.parametrize("realtime", [True, False], ids=["realtime", "no-realtime"])
+def test_a_bridge_runs_every_thread_under_the_scheduling_it_reports(
+    realtime: bool, tmp_path: Path
+) -> None:
+    """`sopra bridge sim` asks for SCHED_FIFO `BRIDGE_PRIORITY` for the whole process (its
+    Zenoh and plant threads inherit it) unless `--no-realtime`; it says which it got, and
+    every thread runs under what it said (SCHED_OTHER where the OS refuses)."""
+    args = ["--zenoh-connect", "tcp/127.0.0.1:9", "--robot", f"sched{os.getpid()}"]
+    bridge = BridgeProcess(args if realtime else [*args, "--no-realtime"], tmp_path / "err")
+    try:
+        deadline = time.monotonic() + 60.0
+        while "sopra bridge sim: robot" not in bridge.stderr():  # past the threads' start
+            assert bridge.alive() and time.monotonic() < deadline, bridge.stderr()
+            time.sleep(0.05)
+        time.sleep(0.5)  # Zenoh's pools and the plant's thread are up
+        said = next(line for line in bridge.stderr().splitlines() if "SCHED_" in line).split(
+            ": ", 1
+        )[1]
+        threads = [int(t) for t in os.listdir(f"/proc/{bridge.pid}/task")]
+        policies = {os.sched_getscheduler(t) for t in threads}
+        priorities = {os.sched_getparam(t).sched_priority for t in threads}
+        print(f"\n{said}: {len(threads)} threads, policies {policies}, priorities {priorities}")
+        assert len(threads) > 2
+        if said.startswith("SCHED_FIFO"):
+            assert realtime and said == f"SCHED_FIFO {BRIDGE_PRIORITY}"
+            assert policies == {os.SCHED_FIFO} and priorities == {BRIDGE_PRIORITY}
+        else:
+            assert said == NOT_ASKED if not realtime else "refused" in said
+            assert policies == {os.SCHED_OTHER}
+    finally:
+        bridge.stop()
