@@ -32,6 +32,56 @@ def quat_from_matrix(R: Array) -> Array:
     return q if q[0] >= 0 else -q
 
 
+def quats_from_matrices(R: Array) -> Array:
+    """`quat_from_matrix` of each of (n, 3, 3) rotations at once: (n, 4), w ≥ 0.
+
+    Shepperd's four candidates are the rows of one symmetric matrix, K = 4 q qᵀ built from
+    sums and differences of R's entries; the row of K's largest diagonal entry, divided by the
+    square root of that entry, is q (up to sign), so no branch divides by a small number.
+    """
+    m = np.asarray(R, dtype=float)
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    a, b, c = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    d, e, f = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    K = np.empty((m.shape[0], 4, 4))
+    K[:, 0] = np.stack([1.0 + m00 + m11 + m22, a, b, c], axis=1)
+    K[:, 1] = np.stack([a, 1.0 + m00 - m11 - m22, d, e], axis=1)
+    K[:, 2] = np.stack([b, d, 1.0 - m00 + m11 - m22, f], axis=1)
+    K[:, 3] = np.stack([c, e, f, 1.0 - m00 - m11 + m22], axis=1)
+    rows = np.arange(m.shape[0])
+    i = np.argmax(K[:, [0, 1, 2, 3], [0, 1, 2, 3]], axis=1)
+    q = K[rows, i]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q * np.where(q[:, :1] < 0.0, -1.0, 1.0)
+
+
+def quats_from_rotation_vectors(omega: Array) -> Array:
+    """Unit quaternions (n, 4) of (n, 3) rotation vectors ω [rad]: (cos θ/2, sin θ/2 · ω/θ)."""
+    w = np.asarray(omega, dtype=float)
+    theta = np.linalg.norm(w, axis=1)
+    half = 0.5 * theta
+    # sin(θ/2)/θ → 1/2 as θ → 0 (its series to O(θ²) is exact in doubles below 1e-4).
+    k = np.where(
+        theta > 1e-4, np.sin(half) / np.where(theta > 1e-4, theta, 1.0), 0.5 - theta**2 / 48.0
+    )
+    return np.concatenate([np.cos(half)[:, None], k[:, None] * w], axis=1)
+
+
+def quat_products(a: Array, b: Array) -> Array:
+    """Hamilton products a ⊗ b of (n, 4) quaternions (w, x, y, z): the rotation b, then a."""
+    w1, x1, y1, z1 = np.asarray(a, dtype=float).T
+    w2, x2, y2, z2 = np.asarray(b, dtype=float).T
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=1,
+    )
+
+
 def matrix_from_quat(wxyz: Array) -> Array:
     """Rotation matrix of a quaternion (w, x, y, z); normalizes it first."""
     w, x, y, z = np.asarray(wxyz, dtype=float) / np.linalg.norm(wxyz)

@@ -6,7 +6,7 @@ from collections import deque
 
 import numpy as np
 
-from control.rotations import exp_so3, quat_from_matrix
+from control.rotations import quat_products, quats_from_matrices, quats_from_rotation_vectors
 from hw.messages import MocapBody, MocapFrame
 from hw.sim.config import PlantConfig
 from hw.sim.plant import SimPlant
@@ -31,30 +31,34 @@ class MocapSynth:
         n = plant.robot.description.n_segments
         self.arm_bodies = ("mount", "stage", *[f"seg{i}" for i in range(1, n)], "tip")
 
-    def _noisy(self, name: str, T: np.ndarray) -> MocapBody:
-        cfg = self.config
-        p = T[:3, 3].copy()
-        R = T[:3, :3]
-        if name != "mount":  # the mount is the fixed reference body
-            if cfg.mocap_position_noise_m > 0:
-                p += self.rng.normal(0.0, cfg.mocap_position_noise_m, 3)
-            if cfg.mocap_rotation_noise_rad > 0:
-                R = exp_so3(self.rng.normal(0.0, cfg.mocap_rotation_noise_rad, 3)) @ R
-        return MocapBody(
-            name=name,
-            position_m=p.tolist(),
-            wxyz=quat_from_matrix(R).tolist(),
-            valid=True,
-        )
-
     def capture(self, t_ns: int) -> None:
-        """Snapshot the plant's bodies and scene objects at time `t_ns` (sender's clock)."""
+        """Snapshot the plant's bodies and scene objects at time `t_ns` (sender's clock).
+
+        All bodies at once (positions (n, 3), quaternions (n, 4)): per-body rotation matrices
+        and their products cost the simulator more than its plant step at 200 Hz."""
+        cfg = self.config
         poses = self.plant.body_poses()
-        bodies = [self._noisy(name, poses[name]) for name in self.arm_bodies]
-        for obj in self.plant.scene.objects:
-            T = np.eye(4)
-            T[:3, 3] = obj.position_m
-            bodies.append(self._noisy(obj.name, T))
+        arm = np.stack([poses[name] for name in self.arm_bodies])
+        objects = self.plant.scene.objects
+        names = [*self.arm_bodies, *(obj.name for obj in objects)]
+        position = np.empty((len(names), 3))
+        wxyz = np.zeros((len(names), 4))
+        position[: len(arm)] = arm[:, :3, 3]
+        wxyz[: len(arm)] = quats_from_matrices(arm[:, :3, :3])
+        for i, obj in enumerate(objects, start=len(arm)):
+            position[i] = obj.position_m
+            wxyz[i, 0] = 1.0
+        # Noise on every body but the mount (index 0), the fixed reference body.
+        if cfg.mocap_position_noise_m > 0:
+            position[1:] += self.rng.normal(0.0, cfg.mocap_position_noise_m, (len(names) - 1, 3))
+        if cfg.mocap_rotation_noise_rad > 0:
+            turn = self.rng.normal(0.0, cfg.mocap_rotation_noise_rad, (len(names) - 1, 3))
+            noisy = quat_products(quats_from_rotation_vectors(turn), wxyz[1:])
+            wxyz[1:] = noisy * np.where(noisy[:, :1] < 0.0, -1.0, 1.0)  # w ≥ 0
+        bodies = [
+            MocapBody(name=name, position_m=p, wxyz=q, valid=True)
+            for name, p, q in zip(names, position.tolist(), wxyz.tolist(), strict=True)
+        ]
         frame = MocapFrame(seq=self.seq, t_ns=t_ns, bodies=bodies)
         self.seq += 1
         due_ns = t_ns + int(self.config.mocap_latency_s * 1e9)

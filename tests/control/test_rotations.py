@@ -9,7 +9,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from control.rotations import exp_so3, log_so3, matrix_from_quat, quat_from_matrix
+from control.rotations import (
+    exp_so3,
+    log_so3,
+    matrix_from_quat,
+    quat_from_matrix,
+    quat_products,
+    quats_from_matrices,
+    quats_from_rotation_vectors,
+)
 
 component = st.floats(-1.0, 1.0)
 
@@ -100,3 +108,40 @@ def test_log_near_pi_gives_a_valid_rotation_vector(axis: tuple[float, ...], delt
     w = log_so3(R)
     assert np.linalg.norm(w) == pytest.approx(math.pi - delta, abs=1e-6)
     np.testing.assert_allclose(exp_so3(w), R, atol=1e-6)
+
+
+def _same_rotation(a: np.ndarray, b: np.ndarray) -> float:
+    """Largest difference between quaternion rows up to their sign."""
+    return float(np.minimum(abs(a - b).max(axis=1), abs(a + b).max(axis=1)).max())
+
+
+EDGE_VECTORS = np.array(
+    [
+        [0.0, 0.0, 0.0],
+        [1e-9, 0.0, 0.0],
+        [3e-5, -1e-5, 2e-5],  # below the series' switch
+        [2e-4, 0.0, 0.0],  # above it
+        [math.pi, 0.0, 0.0],  # half-turns: Shepperd's x, y, z branches
+        [0.0, math.pi, 0.0],
+        [0.0, 0.0, math.pi],
+        [2.0, -1.5, 0.7],
+    ]
+)
+
+
+def test_batched_rotations_match_the_single_ones() -> None:
+    """Quaternions of many matrices, of rotation vectors, and their products equal the
+    one-at-a-time helpers on random rotations and on the edges (tiny angles, half-turns)."""
+    rng = np.random.default_rng(7)
+    omega = np.vstack([rng.normal(size=(300, 3)) * 1.5, EDGE_VECTORS])
+    R = np.array([exp_so3(w) for w in omega])
+    q = quats_from_matrices(R)
+    assert _same_rotation(q, np.array([quat_from_matrix(m) for m in R])) < 1e-14
+    assert np.all(q[:, 0] >= 0.0)
+    from_vectors = quats_from_rotation_vectors(omega)
+    assert _same_rotation(from_vectors, q) < 1e-14
+    assert np.allclose(np.linalg.norm(from_vectors, axis=1), 1.0, atol=1e-15)
+    turns = rng.permutation(omega)
+    product = quat_products(quats_from_rotation_vectors(turns), q)
+    want = np.array([quat_from_matrix(exp_so3(t) @ m) for t, m in zip(turns, R, strict=True)])
+    assert _same_rotation(product, want) < 1e-13

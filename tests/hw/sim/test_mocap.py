@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from control.description import RobotDescription
-from control.rotations import quat_from_matrix
+from control.rotations import log_so3, matrix_from_quat, quat_from_matrix
 from hw.messages import validate_mocap_frame
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
@@ -51,18 +51,24 @@ def test_noise_has_the_configured_spread_and_spares_the_mount(
     """Position noise has the configured σ on every body but the fixed mount."""
     sigma = 0.001
     plant, mocap = synth(description, mocap_position_noise_m=sigma, mocap_rotation_noise_rad=0.01)
-    tip = plant.body_poses()["tip"][:3, 3]
-    errors, mounts = [], []
+    poses = plant.body_poses()
+    tip = poses["tip"][:3, 3]
+    errors, mounts, angles = [], [], []
     for i in range(400):
         mocap.capture(i)
         (frame,) = mocap.due(i)
         validate_mocap_frame(frame)  # noisy quaternions stay unit
         by_name = {b.name: b for b in frame.bodies}
         errors.append(np.array(by_name["tip"].position_m) - tip)
-        mounts.append(by_name["mount"].position_m)
+        mounts.append((by_name["mount"].position_m, by_name["mount"].wxyz))
+        turn = matrix_from_quat(by_name["seg1"].wxyz) @ poses["seg1"][:3, :3].T
+        angles.append(np.linalg.norm(log_so3(turn)))
+        assert all(b.wxyz[0] >= 0.0 for b in frame.bodies)
     assert np.std(errors) == pytest.approx(sigma, rel=0.1)
     assert np.abs(np.mean(errors, axis=0)).max() < 4 * sigma / np.sqrt(400)  # unbiased
-    assert np.all(np.array(mounts) == 0.0)
+    assert all(p == [0.0, 0.0, 0.0] and q == [1.0, 0.0, 0.0, 0.0] for p, q in mounts)
+    # A rotation vector of σ per axis turns by √3 σ RMS.
+    assert np.sqrt(np.mean(np.square(angles))) == pytest.approx(np.sqrt(3) * 0.01, rel=0.1)
 
 
 def test_frames_come_due_after_the_latency(description: RobotDescription) -> None:
