@@ -100,7 +100,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
 
 
 @pytest.mark.browser
-@pytest.mark.timeout(400)  # two Chromium runs of up to 120 s each on a slow machine
+@pytest.mark.timeout(700)  # two Chromium runs of up to 300 s each on a slow machine
 @pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
 )
@@ -129,7 +129,8 @@ def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) ->
                 served.viewer,
             ],
             capture_output=True,
-            timeout=120,
+            # Idle, ~15 s; software GL starved by other processes took over 120 s.
+            timeout=300,
             env={**os.environ, "HOME": profile},
         )
         assert shot.exists(), "chromium wrote no screenshot"
@@ -149,6 +150,7 @@ def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) ->
     assert std > 10.0, f"contrast {std:.1f}: the scene looks empty"
 
 
+@pytest.mark.timeout(400)  # idle ~15 s; a starved machine runs the motion slower
 def test_rest_pick_and_place_moves_the_object(served: Served) -> None:
     """A pick-and-place posted over REST succeeds and the object ends at the place point."""
     client = httpx.Client(base_url=served.api, timeout=10)
@@ -161,7 +163,7 @@ def test_rest_pick_and_place_moves_the_object(served: Served) -> None:
     )
     assert response.status_code == 202, response.text
     task_id = response.json()["id"]
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     status = {}
     while time.monotonic() < deadline:
         status = client.get(f"/api/tasks/{task_id}").json()
