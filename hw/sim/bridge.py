@@ -1,9 +1,14 @@
 """`sopra bridge sim`: the simulated plant as a Zenoh process, speaking the valve and mocap
 bridges' protocol.
 
-One thread paces the plant against the wall clock (fixed 1 ms steps, catching up by at most
+One thread paces the plant against the clock (fixed 1 ms steps, catching up by at most
 `MAX_CATCH_UP_S` after a stall), applies the newest valid command, publishes mocap frames at
-the mocap rate and valve state at the valve rate. Wire stamps (`t_ns`) are wall-clock time
+the mocap rate and valve state at the valve rate. It wakes only when something is due on the
+wire (a capture, a frame whose latency has passed, a valve state) and then runs the steps
+since its last wake in one go, each step at its own time: a command counts from the step
+after its arrival, a capture is stamped with its step's time. So the plant is the same as
+one stepped on time at 1 kHz, for ~400 wake-ups a second instead of 1000 (on a VM each
+wake-up costs more than a plant step). Wire stamps (`t_ns`) are wall-clock time
 (`time.time_ns`), comparable across machines with synchronized clocks.
 
 Its own watchdog vents every channel to 0 Pa and sets `fault` when no valid command arrived
@@ -91,8 +96,9 @@ class SimBridge:
         self._stop.set()
 
     def _apply_commands(self, now_ns: int) -> None:
+        """Apply the newest command if it had arrived by `now_ns` (a step's monotonic time)."""
         latest = self.link.latest_command
-        if latest is not None and latest is not self._last_seen:
+        if latest is not None and latest is not self._last_seen and latest[1] <= now_ns:
             self._last_seen = latest
             cmd, _arrival = latest
             self.plant.command(cmd.pressure_pa, cmd.gripper_closed)
@@ -126,26 +132,28 @@ class SimBridge:
         dt = self.plant.config.dt_s
         mocap_period = 1.0 / self.settings.mocap_rate_hz
         valve_period = 1.0 / self.settings.valve_rate_hz
-        start = time.monotonic()
+        start_ns = time.monotonic_ns()
         sim_t = 0.0
         next_mocap = next_valve = 0.0
         while not self._stop.is_set():
-            now = time.monotonic() - start
+            now = (time.monotonic_ns() - start_ns) * 1e-9
+            wall_offset_ns = time.time_ns() - time.monotonic_ns()  # the wall clock may step
             if now - sim_t > MAX_CATCH_UP_S:
                 sim_t = now - MAX_CATCH_UP_S  # stalled: drop the backlog, don't spiral
             while sim_t + dt <= now:
-                self._apply_commands(time.monotonic_ns())
+                step_ns = start_ns + round((sim_t + dt) * 1e9)  # this step's monotonic time
+                self._apply_commands(step_ns)
                 self.plant.step()
                 sim_t += dt
                 if sim_t >= next_mocap:
-                    self.mocap.capture(time.time_ns())
+                    self.mocap.capture(step_ns + wall_offset_ns)
                     next_mocap += mocap_period
                     if next_mocap < sim_t:
                         next_mocap = sim_t + mocap_period
                 if sim_t >= next_valve:
                     # On the plant's clock like mocap, so a starved process catches up on
                     # its valve-state rate too instead of publishing once per late wake-up.
-                    self._publish_valve_state()
+                    self._publish_valve_state(step_ns + wall_offset_ns)
                     next_valve = max(next_valve + valve_period, sim_t - MAX_CATCH_UP_S)
             while not self._fault_requests.empty():
                 fault = self._fault_requests.get()
@@ -154,16 +162,29 @@ class SimBridge:
             frames = self.mocap_faults.filter(self.mocap.due(time.time_ns()), time.monotonic_ns())
             for frame in frames:
                 self.link.publish_mocap_frame(frame)
-            # Sleep to the next plant step; the loop wakes at about 1 kHz.
-            wait = sim_t + dt - (time.monotonic() - start)
-            if wait > 0:
-                self._stop.wait(wait)
+            self._sleep_until_due(start_ns, sim_t, dt, min(next_mocap, next_valve))
 
-    def _publish_valve_state(self) -> None:
+    def _sleep_until_due(self, start_ns: int, sim_t: float, dt: float, next_s: float) -> None:
+        """Sleep until the next step that is due on the wire (`next_s`, plant time [s]), the
+        next pending frame's release, or a new fault request; at most 50 ms (stop checks)."""
+        wake_ns = start_ns + round(max(next_s, sim_t + dt) * 1e9)
+        due_wall_ns = self.mocap.next_due_ns()
+        if due_wall_ns is not None:
+            wake_ns = min(wake_ns, due_wall_ns - (time.time_ns() - time.monotonic_ns()))
+        release_ns = self.mocap_faults.next_release_ns()
+        if release_ns is not None:
+            wake_ns = min(wake_ns, release_ns)
+        if self.settings.fault_injection:
+            wake_ns = min(wake_ns, start_ns + round((sim_t + dt) * 1e9))  # requests promptly
+        wait_s = (wake_ns - time.monotonic_ns()) * 1e-9
+        if wait_s > 0:
+            time.sleep(min(wait_s, 0.05))  # cheaper than an Event's timed wait
+
+    def _publish_valve_state(self, t_ns: int) -> None:
         self.link.publish_valve_state(
             ValveState(
                 seq=self.applied_seq,
-                t_ns=time.time_ns(),
+                t_ns=t_ns,
                 pressure_pa=self.plant.pressure_pa.tolist(),
                 fault=self.fault,
             )

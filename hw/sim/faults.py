@@ -72,6 +72,10 @@ class MocapFaults:
         if fault.freeze_s > 0:
             self._freeze_until_ns = now_ns + round(fault.freeze_s * 1e9)
 
+    def next_release_ns(self) -> int | None:
+        """When the oldest delayed frame is released [ns, monotonic], if one is held."""
+        return self._queue[0][0] if self._queue else None
+
     def filter(self, frames: list[MocapFrame], now_ns: int) -> list[MocapFrame]:
         """The frames to publish now, given the frames due now (monotonic clock [ns])."""
         if now_ns < self._freeze_until_ns:

@@ -64,6 +64,10 @@ class MocapSynth:
         due_ns = t_ns + int(self.config.mocap_latency_s * 1e9)
         self._pending.append((due_ns, frame))
 
+    def next_due_ns(self) -> int | None:
+        """When the oldest pending frame comes due [ns, the capture stamps' clock]."""
+        return self._pending[0][0] if self._pending else None
+
     def due(self, now_ns: int) -> list[MocapFrame]:
         """Frames whose latency has passed by `now_ns`, minus the dropped ones."""
         out = []

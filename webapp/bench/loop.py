@@ -15,6 +15,7 @@ import bisect
 import multiprocessing as mp
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -34,7 +35,12 @@ from hw.sim.plant import SimPlant
 from webapp.bench.zenoh_roundtrip import _free_port
 from webapp.core.control_loop import ControlLoop, next_tick_after
 from webapp.core.loop_stats import LoopStats
-from webapp.core.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
+from webapp.core.scheduling import (
+    CONTROL_PRIORITY,
+    NOT_ASKED,
+    raise_thread_priority,
+    spawning_at,
+)
 
 FLOOR_START_S = 30.0
 """The bare ticking process must start (and, after its run, report) within this [s]."""
@@ -42,8 +48,38 @@ COINCIDENCE_NS = 10_000_000
 """A loop miss this close to a miss of the bare ticking process counts as the machine's [ns]."""
 
 
-def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
-    """Per-step time of estimate + model + control + allocation [µs], on plant frames."""
+def bench_control_step(
+    robot: Robot, steps: int = 3000, period_s: float | None = None, realtime: bool = False
+) -> dict[str, float]:
+    """Per-step time of estimate + model + control + allocation [µs], on plant frames.
+
+    period_s: None steps back to back (warm caches: the step's own cost); else one step per
+    period on an absolute schedule, sleeping between, as the control loop runs (on these VMs
+    a step after a 5 ms sleep takes 2–3× as long: cold caches and a vCPU woken from idle).
+    realtime: run under the loop's SCHED_FIFO priority, if permitted (in a thread of its own).
+    """
+    if realtime:
+        out: list[dict[str, float]] = []
+        worker = threading.Thread(
+            target=lambda: out.append(_paced_steps_at_loop_priority(robot, steps, period_s))
+        )
+        worker.start()
+        worker.join()
+        return out[0]
+    return _control_steps(robot, steps, period_s)
+
+
+def _paced_steps_at_loop_priority(
+    robot: Robot, steps: int, period_s: float | None
+) -> dict[str, float]:
+    _label, restore = raise_thread_priority(CONTROL_PRIORITY)
+    try:
+        return _control_steps(robot, steps, period_s)
+    finally:
+        restore()
+
+
+def _control_steps(robot: Robot, steps: int, period_s: float | None) -> dict[str, float]:
     plant = SimPlant(robot.description, PlantConfig())
     mocap = MocapSynth(plant, plant.config, np.random.default_rng(0))
     frames = []
@@ -59,7 +95,11 @@ def bench_control_step(robot: Robot, steps: int = 3000) -> dict[str, float]:
     ref = Reference.hold(np.array([0.0, 0.0, -0.31]))
     samples = []
     clock = time.perf_counter
+    next_s = clock()
     for frame in frames:
+        if period_s is not None:
+            next_s += period_s
+            time.sleep(max(0.0, next_s - clock()))
         t0 = clock()
         est = estimator.update(frame.seq, frame.t_ns, frame_bodies(frame))
         if est is not None:

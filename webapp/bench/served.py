@@ -5,8 +5,9 @@ of `seconds` each: idle (no browser), and with one viewer client reading every f
 websocket client a browser is to viser, no rendering). Per phase: CPU of the server and of
 `sopra bridge sim` [% of one core, from /proc], the loop's deadline misses beside the
 machine's floor (a bare process ticking at the loop's rate and priority over the same
-window), the loop's compute p50 beside an isolated control step measured in the same run,
-stale-mocap holds per minute, and the frames and bytes the viewer client received.
+window), the loop's compute p50 beside an isolated control step measured in the same run
+(back to back, and alone at the loop's rate and priority: on a VM a step after a sleep costs
+2–3× a warm one, a floor the served process cannot remove), stale-mocap holds per minute, and the frames and bytes the viewer client received.
 """
 
 from __future__ import annotations
@@ -65,6 +66,9 @@ class ServedBench:
     rate_hz: float
     scheduling: str
     isolated_step_p50_us: float
+    """The control step back to back in this process [µs] (`bench_control_step`)."""
+    paced_step_p50_us: float
+    """The same step alone, one per loop period at the loop's priority [µs]."""
     idle: ServedPhase
     one_viewer: ServedPhase
 
@@ -77,7 +81,8 @@ class ServedBench:
     def format_report(self) -> str:
         lines = [
             f"served system (sopra serve + sopra bridge sim, SIMULATION; loop {self.rate_hz:g} Hz, "
-            f"{self.scheduling}); isolated control step p50 {self.isolated_step_p50_us:.0f} µs"
+            f"{self.scheduling}); isolated control step p50 {self.isolated_step_p50_us:.0f} µs "
+            f"back to back, {self.paced_step_p50_us:.0f} µs alone at {self.rate_hz:g} Hz"
         ]
         for p in (self.idle, self.one_viewer):
             lines.append(
@@ -85,7 +90,8 @@ class ServedBench:
                 f"{p.sim_cpu_pct:5.1f} % (of one core); misses {p.deadline_miss_fraction:.2%} "
                 f"({p.misses} of {p.steps}), floor {p.floor_fraction:.2%}; compute p50 "
                 f"{p.compute_p50_us:.0f} µs (×{p.compute_p50_us / self.isolated_step_p50_us:.2f} "
-                f"the isolated step); stale holds {p.stale_holds_per_min:.1f}/min; viewer "
+                f"the isolated step, ×{p.compute_p50_us / self.paced_step_p50_us:.2f} the paced "
+                f"one); stale holds {p.stale_holds_per_min:.1f}/min; viewer "
                 f"{p.viewer_frames_per_s:.0f} frames/s, {p.viewer_kbytes_per_s:.0f} kB/s"
             )
         return "\n".join(lines)
@@ -146,8 +152,12 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
     """`sopra serve` idle for `seconds`, then with one viewer client for `seconds`."""
     from webapp.core.runtime import ServeSettings
 
-    isolated = bench_control_step(load_robot())["p50"]
     rate_hz = ServeSettings.rate_hz
+    robot = load_robot()
+    isolated = bench_control_step(robot)["p50"]
+    # The same steps paced at the loop's rate and priority, alone: what a step costs here
+    # when it runs once per period, before anything else in the served process competes.
+    paced = bench_control_step(robot, int(5 * rate_hz), 1.0 / rate_hz, realtime)["p50"]
     with served("benchserved", None, realtime) as (pid, api_port, viser_port, _startup):
         children = _children(pid)
         if len(children) != 1:
@@ -167,6 +177,7 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
         rate_hz=rate_hz,
         scheduling=loop["scheduling"],
         isolated_step_p50_us=isolated,
+        paced_step_p50_us=paced,
         idle=idle,
         one_viewer=one_viewer,
     )
