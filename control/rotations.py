@@ -32,53 +32,65 @@ def quat_from_matrix(R: Array) -> Array:
     return q if q[0] >= 0 else -q
 
 
-def quats_from_matrices(R: Array) -> Array:
-    """`quat_from_matrix` of each of (n, 3, 3) rotations at once: (n, 4), w ≥ 0.
+def shepperd_wxyz(
+    r00: float,
+    r01: float,
+    r02: float,
+    r10: float,
+    r11: float,
+    r12: float,
+    r20: float,
+    r21: float,
+    r22: float,
+) -> tuple[float, float, float, float]:
+    """(w, x, y, z) of a rotation matrix given by its entries (row by row), of either sign.
 
-    Shepperd's four candidates are the rows of one symmetric matrix, K = 4 q qᵀ built from
-    sums and differences of R's entries; the row of K's largest diagonal entry, divided by the
-    square root of that entry, is q (up to sign), so no branch divides by a small number.
+    For a rotation the result has norm 1 up to rounding; for any other matrix its norm is off
+    (a caller taking matrices from outside checks it), and NaN entries give NaN.
+
+    Shepperd's method on plain floats (a body per call at hundreds of frames a second: numpy's
+    per-call cost would be most of the work): the square root is taken of the largest of 4w²,
+    4x², 4y², 4z² (each a sum of diagonal entries), so it never divides by a small number.
     """
-    m = np.asarray(R, dtype=float)
-    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
-    a, b, c = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
-    d, e, f = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
-    K = np.empty((m.shape[0], 4, 4))
-    K[:, 0] = np.stack([1.0 + m00 + m11 + m22, a, b, c], axis=1)
-    K[:, 1] = np.stack([a, 1.0 + m00 - m11 - m22, d, e], axis=1)
-    K[:, 2] = np.stack([b, d, 1.0 - m00 + m11 - m22, f], axis=1)
-    K[:, 3] = np.stack([c, e, f, 1.0 - m00 - m11 + m22], axis=1)
-    rows = np.arange(m.shape[0])
-    i = np.argmax(K[:, [0, 1, 2, 3], [0, 1, 2, 3]], axis=1)
-    q = K[rows, i]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return q * np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    tr = r00 + r11 + r22
+    # Each branch's root is ≥ 1/2 for finite entries: tr ≥ every diagonal entry means tr ≥ 0;
+    # otherwise the branch's sum exceeds 1 (its diagonal entry beats the trace).
+    if tr >= r00 and tr >= r11 and tr >= r22:
+        w = 0.5 * math.sqrt(1.0 + tr)
+        f = 0.25 / w
+        return w, (r21 - r12) * f, (r02 - r20) * f, (r10 - r01) * f
+    if r00 >= r11 and r00 >= r22:
+        x = 0.5 * math.sqrt(1.0 + r00 - r11 - r22)
+        f = 0.25 / x
+        return (r21 - r12) * f, x, (r01 + r10) * f, (r02 + r20) * f
+    if r11 >= r22:
+        y = 0.5 * math.sqrt(1.0 - r00 + r11 - r22)
+        f = 0.25 / y
+        return (r02 - r20) * f, (r01 + r10) * f, y, (r12 + r21) * f
+    z = 0.5 * math.sqrt(1.0 - r00 - r11 + r22)
+    f = 0.25 / z
+    return (r10 - r01) * f, (r02 + r20) * f, (r12 + r21) * f, z
 
 
-def quats_from_rotation_vectors(omega: Array) -> Array:
-    """Unit quaternions (n, 4) of (n, 3) rotation vectors ω [rad]: (cos θ/2, sin θ/2 · ω/θ)."""
-    w = np.asarray(omega, dtype=float)
-    theta = np.linalg.norm(w, axis=1)
-    half = 0.5 * theta
+def quat_of_rotation_vector(x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """Unit quaternion (cos θ/2, sin θ/2 · ω/θ) of the rotation vector ω = (x, y, z) [rad]."""
+    theta = math.sqrt(x * x + y * y + z * z)
     # sin(θ/2)/θ → 1/2 as θ → 0 (its series to O(θ²) is exact in doubles below 1e-4).
-    k = np.where(
-        theta > 1e-4, np.sin(half) / np.where(theta > 1e-4, theta, 1.0), 0.5 - theta**2 / 48.0
-    )
-    return np.concatenate([np.cos(half)[:, None], k[:, None] * w], axis=1)
+    k = math.sin(0.5 * theta) / theta if theta > 1e-4 else 0.5 - theta * theta / 48.0
+    return math.cos(0.5 * theta), k * x, k * y, k * z
 
 
-def quat_products(a: Array, b: Array) -> Array:
-    """Hamilton products a ⊗ b of (n, 4) quaternions (w, x, y, z): the rotation b, then a."""
-    w1, x1, y1, z1 = np.asarray(a, dtype=float).T
-    w2, x2, y2, z2 = np.asarray(b, dtype=float).T
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=1,
+def quat_product(
+    a: tuple[float, float, float, float], b: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """The Hamilton product a ⊗ b of quaternions (w, x, y, z): the rotation b, then a."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return (
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
     )
 
 

@@ -27,6 +27,7 @@ from typing import Any, Final
 import qtm_rt
 from qtm_rt.packet import QRTComponentType, QRTEvent, QRTPacket
 
+from control.rotations import shepperd_wxyz
 from hw.keys import Keys
 from hw.link import BridgeLink, LinkError
 from hw.messages import MessageError, MocapBody, MocapFrame
@@ -82,34 +83,8 @@ def _wxyz(
     r12: float,
     r22: float,
 ) -> list[float] | None:
-    # Shepperd's method: the square root is taken of the largest of 4w², 4x², 4y², 4z² (each
-    # a sum of diagonal entries), so it never divides by a small number.
-    tr = r00 + r11 + r22
-    if tr >= r00 and tr >= r11 and tr >= r22:
-        s = 1.0 + tr
-        if not s > 0.0:
-            return None
-        w = 0.5 * math.sqrt(s)
-        f = 0.25 / w
-        x, y, z = (r21 - r12) * f, (r02 - r20) * f, (r10 - r01) * f
-    elif r00 >= r11 and r00 >= r22:
-        x = 0.5 * math.sqrt(max(1.0 + r00 - r11 - r22, 0.0))
-        if x == 0.0:
-            return None
-        f = 0.25 / x
-        w, y, z = (r21 - r12) * f, (r01 + r10) * f, (r02 + r20) * f
-    elif r11 >= r22:
-        y = 0.5 * math.sqrt(max(1.0 - r00 + r11 - r22, 0.0))
-        if y == 0.0:
-            return None
-        f = 0.25 / y
-        w, x, z = (r02 - r20) * f, (r01 + r10) * f, (r12 + r21) * f
-    else:
-        z = 0.5 * math.sqrt(max(1.0 - r00 - r11 + r22, 0.0))
-        if z == 0.0:
-            return None
-        f = 0.25 / z
-        w, x, y = (r10 - r01) * f, (r02 + r20) * f, (r12 + r21) * f
+    # QTM's order is by columns; the entries are finite (checked by the caller).
+    w, x, y, z = shepperd_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22)
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > QUAT_NORM_TOL:
         return None

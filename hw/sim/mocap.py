@@ -2,16 +2,28 @@
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
 
-from control.rotations import quat_products, quats_from_matrices, quats_from_rotation_vectors
+from control.rotations import quat_of_rotation_vector, quat_product, shepperd_wxyz
 from hw.messages import MocapBody, MocapFrame
 from hw.sim.config import PlantConfig
 from hw.sim.plant import SimPlant
 
 ARM_BODIES = ("mount", "stage", "seg1", "tip")
+
+
+def _body(name: str, position_m: list[float], q: tuple[float, float, float, float]) -> MocapBody:
+    """A valid wire body; the quaternion normalized with w ≥ 0."""
+    w, x, y, z = q
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        norm = -norm
+    return MocapBody(
+        name=name, position_m=position_m, wxyz=[w / norm, x / norm, y / norm, z / norm], valid=True
+    )
 
 
 class MocapSynth:
@@ -34,31 +46,31 @@ class MocapSynth:
     def capture(self, t_ns: int) -> None:
         """Snapshot the plant's bodies and scene objects at time `t_ns` (sender's clock).
 
-        All bodies at once (positions (n, 3), quaternions (n, 4)): per-body rotation matrices
-        and their products cost the simulator more than its plant step at 200 Hz."""
+        On plain floats, one random draw for all bodies: per-body numpy rotation products
+        cost the simulator more than its plant step at 200 Hz."""
         cfg = self.config
         poses = self.plant.body_poses()
-        arm = np.stack([poses[name] for name in self.arm_bodies])
-        objects = self.plant.scene.objects
-        names = [*self.arm_bodies, *(obj.name for obj in objects)]
-        position = np.empty((len(names), 3))
-        wxyz = np.zeros((len(names), 4))
-        position[: len(arm)] = arm[:, :3, 3]
-        wxyz[: len(arm)] = quats_from_matrices(arm[:, :3, :3])
-        for i, obj in enumerate(objects, start=len(arm)):
-            position[i] = obj.position_m
-            wxyz[i, 0] = 1.0
+        names: list[str] = []
+        positions: list[list[float]] = []
+        quats: list[tuple[float, float, float, float]] = []
+        for name in self.arm_bodies:
+            (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = poses[name].tolist()
+            names.append(name)
+            positions.append([x, y, z])
+            quats.append(shepperd_wxyz(r00, r01, r02, r10, r11, r12, r20, r21, r22))
+        for obj in self.plant.scene.objects:
+            names.append(obj.name)
+            positions.append([float(v) for v in obj.position_m])
+            quats.append((1.0, 0.0, 0.0, 0.0))
         # Noise on every body but the mount (index 0), the fixed reference body.
-        if cfg.mocap_position_noise_m > 0:
-            position[1:] += self.rng.normal(0.0, cfg.mocap_position_noise_m, (len(names) - 1, 3))
-        if cfg.mocap_rotation_noise_rad > 0:
-            turn = self.rng.normal(0.0, cfg.mocap_rotation_noise_rad, (len(names) - 1, 3))
-            noisy = quat_products(quats_from_rotation_vectors(turn), wxyz[1:])
-            wxyz[1:] = noisy * np.where(noisy[:, :1] < 0.0, -1.0, 1.0)  # w ≥ 0
-        bodies = [
-            MocapBody(name=name, position_m=p, wxyz=q, valid=True)
-            for name, p, q in zip(names, position.tolist(), wxyz.tolist(), strict=True)
-        ]
+        n = len(names) - 1
+        dp = self.rng.normal(0.0, cfg.mocap_position_noise_m, (n, 3)).tolist()
+        dr = self.rng.normal(0.0, cfg.mocap_rotation_noise_rad, (n, 3)).tolist()
+        bodies = [_body(names[0], positions[0], quats[0])]
+        for i in range(n):
+            p, (ex, ey, ez) = positions[i + 1], dp[i]
+            q = quat_product(quat_of_rotation_vector(*dr[i]), quats[i + 1])
+            bodies.append(_body(names[i + 1], [p[0] + ex, p[1] + ey, p[2] + ez], q))
         frame = MocapFrame(seq=self.seq, t_ns=t_ns, bodies=bodies)
         self.seq += 1
         due_ns = t_ns + int(self.config.mocap_latency_s * 1e9)

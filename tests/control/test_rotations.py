@@ -14,9 +14,9 @@ from control.rotations import (
     log_so3,
     matrix_from_quat,
     quat_from_matrix,
-    quat_products,
-    quats_from_matrices,
-    quats_from_rotation_vectors,
+    quat_of_rotation_vector,
+    quat_product,
+    shepperd_wxyz,
 )
 
 component = st.floats(-1.0, 1.0)
@@ -111,8 +111,8 @@ def test_log_near_pi_gives_a_valid_rotation_vector(axis: tuple[float, ...], delt
 
 
 def _same_rotation(a: np.ndarray, b: np.ndarray) -> float:
-    """Largest difference between quaternion rows up to their sign."""
-    return float(np.minimum(abs(a - b).max(axis=1), abs(a + b).max(axis=1)).max())
+    """Largest difference between two quaternions up to their sign."""
+    return float(min(abs(a - b).max(), abs(a + b).max()))
 
 
 EDGE_VECTORS = np.array(
@@ -129,19 +129,21 @@ EDGE_VECTORS = np.array(
 )
 
 
-def test_batched_rotations_match_the_single_ones() -> None:
-    """Quaternions of many matrices, of rotation vectors, and their products equal the
-    one-at-a-time helpers on random rotations and on the edges (tiny angles, half-turns)."""
+def test_float_helpers_match_the_matrix_ones() -> None:
+    """Shepperd on plain floats, the rotation vector's quaternion and the Hamilton product
+    agree with `quat_from_matrix` and `exp_so3` on random rotations and on the edges (tiny
+    angles, half-turns); a matrix that is no rotation gives a norm far from 1."""
     rng = np.random.default_rng(7)
     omega = np.vstack([rng.normal(size=(300, 3)) * 1.5, EDGE_VECTORS])
-    R = np.array([exp_so3(w) for w in omega])
-    q = quats_from_matrices(R)
-    assert _same_rotation(q, np.array([quat_from_matrix(m) for m in R])) < 1e-14
-    assert np.all(q[:, 0] >= 0.0)
-    from_vectors = quats_from_rotation_vectors(omega)
-    assert _same_rotation(from_vectors, q) < 1e-14
-    assert np.allclose(np.linalg.norm(from_vectors, axis=1), 1.0, atol=1e-15)
     turns = rng.permutation(omega)
-    product = quat_products(quats_from_rotation_vectors(turns), q)
-    want = np.array([quat_from_matrix(exp_so3(t) @ m) for t, m in zip(turns, R, strict=True)])
-    assert _same_rotation(product, want) < 1e-13
+    for w, t in zip(omega, turns, strict=True):
+        R = exp_so3(w)
+        q = np.array(shepperd_wxyz(*R.ravel().tolist()))
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-14
+        assert _same_rotation(q, quat_from_matrix(R)) < 1e-14
+        assert _same_rotation(np.array(quat_of_rotation_vector(*w)), q) < 1e-14
+        product = np.array(quat_product(quat_of_rotation_vector(*t), tuple(q)))
+        assert _same_rotation(product, quat_from_matrix(exp_so3(t) @ R)) < 1e-13
+    for not_rotation in (np.zeros((3, 3)), -np.eye(3), 2.0 * np.eye(3)):
+        q = shepperd_wxyz(*not_rotation.ravel().tolist())
+        assert abs(np.linalg.norm(q) - 1.0) > 0.1, not_rotation

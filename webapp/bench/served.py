@@ -7,7 +7,8 @@ websocket client a browser is to viser, no rendering). Per phase: CPU of the ser
 machine's floor (a bare process ticking at the loop's rate and priority over the same
 window), the loop's compute p50 beside an isolated control step measured in the same run
 (back to back, and alone at the loop's rate and priority: on a VM a step after a sleep costs
-2–3× a warm one, a floor the served process cannot remove), stale-mocap holds per minute, and the frames and bytes the viewer client received.
+2–3× a warm one, a floor the served process cannot remove), stale-mocap holds per minute,
+and the frames and bytes the viewer client received.
 """
 
 from __future__ import annotations
