@@ -8,10 +8,10 @@ from hw.session import DEFAULT_ENDPOINT
 from webapp.cli import bridge_emulate, bridge_festo, bridge_qualisys
 from webapp.cli.common import (
     UsageError,
-    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
     add_plant_flags,
+    add_realtime_flag,
     add_zenoh_flags,
     bridge_scheduling,
     end_with_parent,
@@ -79,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     add_parent_pid_flag(p)
-    add_bridge_realtime_flag(p)
+    add_realtime_flag(p, bridge=True)
     add_plant_flags(p)
     p.add_argument(
         "--fault-injection",

@@ -12,10 +12,10 @@ import sys
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
-    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
     add_plant_flags,
+    add_realtime_flag,
     add_zenoh_flags,
     bridge_scheduling,
     end_with_parent,
@@ -115,7 +115,7 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
         "(default 0.8 -0.5 1.6 30)",
     )
     add_parent_pid_flag(p)
-    add_bridge_realtime_flag(p)
+    add_realtime_flag(p, bridge=True)
     add_plant_flags(p)
     p.add_argument(
         "--fault-injection",

@@ -11,9 +11,9 @@ import signal
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
-    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
+    add_realtime_flag,
     add_zenoh_flags,
     bridge_scheduling,
     end_with_parent,
@@ -105,7 +105,7 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
     )
     add_common(p)
     add_parent_pid_flag(p)
-    add_bridge_realtime_flag(p)
+    add_realtime_flag(p, bridge=True)
     # As `sopra bridge sim`: a local listening port lets monitors on this machine reach it.
     add_zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0")
     p.add_argument(

@@ -13,9 +13,9 @@ from hw.qualisys.config import LAB_QTM_HOST, QTM_PORT, QualisysConfigError
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
-    add_bridge_realtime_flag,
     add_common,
     add_parent_pid_flag,
+    add_realtime_flag,
     add_zenoh_flags,
     bridge_scheduling,
     end_with_parent,
@@ -89,7 +89,7 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
     )
     add_common(p)
     add_parent_pid_flag(p)
-    add_bridge_realtime_flag(p)
+    add_realtime_flag(p, bridge=True)
     # Listening on a free local port lets monitors reach the bridge directly (as bridge sim).
     add_zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0")
     p.add_argument(

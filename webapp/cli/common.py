@@ -45,21 +45,14 @@ def add_common(parser: argparse.ArgumentParser, json_output: bool = False) -> No
     )
 
 
-def add_realtime_flag(parser: argparse.ArgumentParser) -> None:
+def add_realtime_flag(parser: argparse.ArgumentParser, bridge: bool = False) -> None:
+    """--no-realtime: of the control loop's thread, or (`bridge`) of a whole bridge process."""
+    what, where = ("this bridge", " below the server's loop") if bridge else ("the loop", "")
     parser.add_argument(
         "--no-realtime",
         action="store_true",
-        help="keep the control loop's thread under normal scheduling (by default it asks the "
-        "OS for SCHED_FIFO, which needs root or CAP_SYS_NICE, and runs normally without)",
-    )
-
-
-def add_bridge_realtime_flag(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--no-realtime",
-        action="store_true",
-        help="run under normal scheduling (by default the bridge asks the OS for SCHED_FIFO "
-        "below the server's loop, which needs root or CAP_SYS_NICE, and runs normally without)",
+        help=f"run {what} under normal scheduling (by default it asks the OS for SCHED_FIFO"
+        f"{where}, which needs root or CAP_SYS_NICE, and runs normally without)",
     )
 
 

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -132,58 +133,82 @@ def spawn(args: list[str], stderr_path: Path) -> subprocess.Popen[bytes]:
         )
 
 
+SETPOINT = [25000.0] * 6 + [0.0, 100000.0]
+
+
+class Held:
+    """An emulated terminal and the server's side of Zenoh, sending `SETPOINT` on demand;
+    `args` are the bridge's flags to reach both."""
+
+    def __init__(self) -> None:
+        self.terminal = FestoTerminal(LAB, tau_s=0.005)
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.link: Link | None = None
+        self.seq = 0
+
+    @property
+    def args(self) -> list[str]:
+        port = str(self.terminal.port)
+        return ["--host", "127.0.0.1", "--port", port, "--zenoh-connect", self.endpoint]
+
+    async def __aenter__(self) -> Held:
+        await self.terminal.start()
+        self.link = Link(ZenohSettings.server(self.endpoint), KEYS, N, asyncio.get_running_loop())
+        self.link.start()
+        return self
+
+    async def __aexit__(self, *_exc: object) -> None:
+        assert self.link is not None
+        self.link.close()
+        await self.terminal.stop()
+
+    async def command_while(self, holds: Callable[[], bool], timeout_s: float, why: str) -> None:
+        """Send `SETPOINT` every 10 ms while `holds()`; AssertionError(why) on timeout."""
+        assert self.link is not None
+        deadline = time.monotonic() + timeout_s
+        while holds():
+            assert time.monotonic() < deadline, why
+            self.seq += 1
+            cmd = ValveCommand(
+                seq=self.seq, t_ns=time.time_ns(), pressure_pa=SETPOINT, gripper_closed=True
+            )
+            self.link.publish_valve_command(cmd)
+            await asyncio.sleep(0.01)
+
+    def writes(self) -> list[tuple[int, ...]]:
+        return [r.values for r in self.terminal.requests if r.function_code == 16]
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_writes_zeros_then_exits_0(sig: signal.Signals, tmp_path: Path) -> None:
     """`sopra bridge festo` on SIGTERM/SIGINT: its last write is all zeros, then exit 0."""
-    setpoint = [25000.0] * 6 + [0.0, 100000.0]
 
     async def main() -> None:
-        terminal = FestoTerminal(LAB, tau_s=0.005)
-        await terminal.start()
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        link = Link(ZenohSettings.server(endpoint), KEYS, N, asyncio.get_running_loop())
-        link.start()
-        stderr_path = tmp_path / "bridge.stderr"
-        args = ["--host", "127.0.0.1", "--port", str(terminal.port), "--zenoh-connect", endpoint]
-        proc = spawn(args, stderr_path)
-        try:
-            seq = 0
-            deadline = time.monotonic() + 60.0  # a loaded machine starts it slowly
-            while not terminal.setpoints_mbar().any():
-                assert time.monotonic() < deadline, stderr_path.read_text()
+        async with Held() as held:
+            stderr_path = tmp_path / "bridge.stderr"
+            proc = spawn(held.args, stderr_path)
+            try:
+                # A loaded machine starts it slowly.
+                await held.command_while(
+                    lambda: not held.terminal.setpoints_mbar().any() and proc.poll() is None,
+                    60.0,
+                    "the bridge never wrote the setpoints",
+                )
                 assert proc.poll() is None, stderr_path.read_text()
-                seq += 1
-                link.publish_valve_command(
-                    ValveCommand(
-                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
-                    )
-                )
-                await asyncio.sleep(0.01)
-            proc.send_signal(sig)
-            # Keep commanding until it exits: the zeros are the bridge's, not its watchdog's.
-            deadline = time.monotonic() + 30.0
-            while proc.poll() is None and time.monotonic() < deadline:
-                seq += 1
-                link.publish_valve_command(
-                    ValveCommand(
-                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
-                    )
-                )
-                await asyncio.sleep(0.01)
-            code = await asyncio.to_thread(proc.wait, 30)
-            err = stderr_path.read_text()
-            assert code == 0, err
-            writes = [r for r in terminal.requests if r.function_code == 16]
-            assert writes[-1].values == (0,) * 16, err
-            assert any(w.values == tuple(expected_registers(setpoint, True)) for w in writes)
-            assert not terminal.setpoints_mbar().any()
-            print(f"\n{sig.name}: exit {code}; stderr tail: {err.strip().splitlines()[-1]}")
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
-            link.close()
-            await terminal.stop()
+                proc.send_signal(sig)
+                # Keep commanding until it exits: the zeros are the bridge's, not its watchdog's.
+                await held.command_while(lambda: proc.poll() is None, 30.0, "it did not exit")
+                code = await asyncio.to_thread(proc.wait, 30)
+                err = stderr_path.read_text()
+                assert code == 0, err
+                assert held.writes()[-1] == (0,) * 16, err
+                assert tuple(expected_registers(SETPOINT, True)) in held.writes()
+                assert not held.terminal.setpoints_mbar().any()
+                print(f"\n{sig.name}: exit {code}; stderr tail: {err.strip().splitlines()[-1]}")
+            finally:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait(5)
 
     asyncio.run(main())
 
@@ -192,69 +217,47 @@ def test_a_parent_killed_with_sigkill_still_gets_zeros_written(tmp_path: Path) -
     """`--parent-pid` as `sopra serve` starts it: the parent dies by kill -9 (no chance to stop
     its children) while the bridge holds pressures; the bridge writes zeros and exits on its
     own, without waiting for its watchdog (it gets SIGTERM when the parent dies)."""
-    setpoint = [25000.0] * 6 + [0.0, 100000.0]
+    pid_path = tmp_path / "bridge.pid"
+    err_path = tmp_path / "bridge.pid.err"
+    # The parent: starts the bridge with its own pid as --parent-pid, then only waits.
+    parent_code = (
+        "import os, subprocess, sys, time\n"
+        "cmd = sys.argv[2:] + ['--parent-pid', str(os.getpid())]\n"
+        "with open(sys.argv[1] + '.err', 'wb') as err:\n"
+        "    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,"
+        " stderr=err)\n"
+        "open(sys.argv[1], 'w').write(str(p.pid))\n"
+        "time.sleep(600)\n"
+    )
 
     async def main() -> None:
-        terminal = FestoTerminal(LAB, tau_s=0.005)
-        await terminal.start()
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        link = Link(ZenohSettings.server(endpoint), KEYS, N, asyncio.get_running_loop())
-        link.start()
-        pid_path = tmp_path / "bridge.pid"
-        err_path = tmp_path / "bridge.pid.err"
-        args = ["--host", "127.0.0.1", "--port", str(terminal.port), "--zenoh-connect", endpoint]
-        # The parent: starts the bridge with its own pid as --parent-pid, then only waits.
-        parent_code = (
-            "import os, subprocess, sys, time\n"
-            "cmd = sys.argv[2:] + ['--parent-pid', str(os.getpid())]\n"
-            "with open(sys.argv[1] + '.err', 'wb') as err:\n"
-            "    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,"
-            " stderr=err)\n"
-            "open(sys.argv[1], 'w').write(str(p.pid))\n"
-            "time.sleep(600)\n"
-        )
-        parent = subprocess.Popen(
-            [sys.executable, "-c", parent_code, str(pid_path), *BRIDGE_FESTO, *args], cwd=REPO
-        )
-        bridge_pid: int | None = None
-        try:
-            seq = 0
-            deadline = time.monotonic() + 60.0  # a loaded machine starts it slowly
-            while not terminal.setpoints_mbar().any():
-                assert time.monotonic() < deadline, err_path.read_text()
-                seq += 1
-                link.publish_valve_command(
-                    ValveCommand(
-                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
-                    )
+        async with Held() as held:
+            parent = subprocess.Popen(
+                [sys.executable, "-c", parent_code, str(pid_path), *BRIDGE_FESTO, *held.args],
+                cwd=REPO,
+            )
+            bridge_pid: int | None = None
+            try:
+                await held.command_while(
+                    lambda: not held.terminal.setpoints_mbar().any(),
+                    60.0,  # a loaded machine starts it slowly
+                    "the bridge never wrote the setpoints",
                 )
-                await asyncio.sleep(0.01)
-            bridge_pid = int(pid_path.read_text())
-            parent.kill()
-            parent.wait(5)
-            # Keep commanding: the zeros must come from the parent's death, not the watchdog.
-            deadline = time.monotonic() + 30.0
-            while _alive(bridge_pid) and time.monotonic() < deadline:
-                seq += 1
-                link.publish_valve_command(
-                    ValveCommand(
-                        seq=seq, t_ns=time.time_ns(), pressure_pa=setpoint, gripper_closed=True
-                    )
-                )
-                await asyncio.sleep(0.01)
-            err = err_path.read_text()
-            assert not _alive(bridge_pid), err
-            writes = [r for r in terminal.requests if r.function_code == 16]
-            assert writes[-1].values == (0,) * 16, err
-            assert "zeros written" in err, err
-        finally:
-            if parent.poll() is None:
+                bridge_pid = int(pid_path.read_text())
                 parent.kill()
                 parent.wait(5)
-            if bridge_pid is not None and _alive(bridge_pid):
-                os.kill(bridge_pid, signal.SIGKILL)
-            link.close()
-            await terminal.stop()
+                # Keep commanding: the zeros must come from the parent's death, not the watchdog.
+                pid = bridge_pid
+                await held.command_while(lambda: _alive(pid), 30.0, "the bridge did not exit")
+                err = err_path.read_text()
+                assert held.writes()[-1] == (0,) * 16, err
+                assert "zeros written" in err, err
+            finally:
+                if parent.poll() is None:
+                    parent.kill()
+                    parent.wait(5)
+                if bridge_pid is not None and _alive(bridge_pid):
+                    os.kill(bridge_pid, signal.SIGKILL)
 
     asyncio.run(main())
 
