@@ -13,6 +13,10 @@ already a point.
 
 The load generator speaks bare HTTP/1.1 on asyncio streams: an HTTP client library would
 cost more CPU per request than the server on these 2 cores and measure itself instead.
+
+Then, the server stopped, the baseline: a bare FastAPI app under uvicorn returning the same
+document (the last state the server answered; `webapp/bench/api_bare.py`), loaded the same way
+for `seconds`: `ratio_to_bare` is the server's requests/s over the bare app's.
 """
 
 from __future__ import annotations
@@ -290,6 +294,37 @@ def served(
             proc.wait()
 
 
+def _bare_load(document: bytes, seconds: float) -> dict[str, Any]:
+    """The load generator for `seconds` against a bare FastAPI app returning `document`."""
+    port = _free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "webapp.bench.api_bare", str(port)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+    )
+    try:
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(json.dumps(json.loads(document)).encode() + b"\n")
+        proc.stdin.flush()
+        if proc.stdout.readline().strip() != b"ready":
+            raise RuntimeError("the bare FastAPI app did not start")
+        ctx = mp.get_context("spawn")
+        parent, child = ctx.Pipe(duplex=False)
+        gen = ctx.Process(target=_load_process, args=(port, seconds, CONNECTIONS, None, child))
+        gen.start()
+        load: dict[str, Any] = parent.recv()
+        gen.join(10)
+        return load
+    finally:
+        if proc.stdin is not None:
+            proc.stdin.close()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def bench_api_state(
     seconds: float = 10.0, rate_hz: float | None = None, realtime: bool = True
 ) -> dict[str, Any]:
@@ -302,12 +337,18 @@ def bench_api_state(
     loop_hz = rate_hz if rate_hz is not None else ServeSettings.rate_hz  # serve's default
     with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port, startup):
         result = asyncio.run(_phases(api_port, viser_port, seconds, loop_hz, realtime))
-        scheduling = json.loads(_request(api_port, "/api/state")[1])["loop"]["scheduling"]
+        document = _request(api_port, "/api/state")[1]
+        scheduling = json.loads(document)["loop"]["scheduling"]
+    bare = _bare_load(document, seconds)
     load = result["load"]
     rps = load["requests"] / load["seconds"]
+    bare_rps = bare["requests"] / bare["seconds"]
     rise_pp = 100.0 * (result["loaded"]["fraction"] - result["idle"]["fraction"])
     return {
         "rps": rps,
+        "bare_rps": bare_rps,
+        "ratio_to_bare": rps / bare_rps if bare_rps > 0 else 0.0,
+        "bare_errors": bare["errors"],
         "seconds": seconds,
         "connections": CONNECTIONS,
         "viewer_clients": VIEWER_CLIENTS,

@@ -99,7 +99,8 @@ def run_bench(
 
         say(
             f"GET /api/state against sopra serve with 4 viewer clients: {loop_seconds:g} s "
-            f"without, then {loop_seconds:g} s with load (start-up and workspace first)…"
+            f"without, then {loop_seconds:g} s with load (start-up and workspace first), then "
+            f"a bare FastAPI app for {loop_seconds:g} s…"
         )
         api = bench_api_state(loop_seconds, realtime=realtime)
         out["api_state_rps"] = api["rps"]
@@ -187,6 +188,10 @@ def format_report(result: dict[str, Any]) -> str:
             f"keep-alive connections, {api['viewer_clients']} viewer clients; latency p50 "
             f"{api['latency_ms_p50']:.1f} ms, p99 {api['latency_ms_p99']:.1f} ms; "
             f"{api['errors']} errors)"
+        )
+        out(
+            f"  a bare FastAPI app returning the same JSON, same load, same run: "
+            f"{api['bare_rps']:,.0f} requests/s; ratio {api['ratio_to_bare']:.2f} (goal ≥ 0.5)"
         )
         out(
             f"  loop ({api['loop_scheduling']}) deadline misses: "

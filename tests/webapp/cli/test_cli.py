@@ -143,12 +143,15 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         assert loop["own_miss_fraction"] == pytest.approx(own)
     api = doc["api_state"]
     assert api["loop_scheduling"] == doc["loop"]["scheduling"]
+    assert api["bare_rps"] > 0 and api["bare_errors"] == 0
+    assert api["ratio_to_bare"] == pytest.approx(api["rps"] / api["bare_rps"])
     for phase in ("idle", "loaded", "paced"):
         assert 0.0 <= api[f"floor_fraction_{phase}"] <= 1.0
     # Start-up: both pages answer before the workspace is done; the times are the server's
     # own (a ready server could not be measured below the interpreter's start of ~0.3 s).
     assert 0.3 < api["startup_page_s"] < 60 and 0.3 < api["startup_arm_holding_s"] < 60
     served = doc["served"]
+    assert served["isolated_step_p50_us"] > 0 and served["paced_step_p50_us"] > 0
     for phase in ("idle", "one_viewer"):
         assert served[phase]["steps"] > 0 and 0 <= served[phase]["server_cpu_pct"] <= 200
     assert served["one_viewer"]["viewer_frames_per_s"] > 0
