@@ -24,19 +24,44 @@ def random_configurations(robot: Robot, n: int, rng: np.random.Generator) -> np.
 
 
 def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[str, float]:
-    """Per-call time of `robot.update` (all model terms for one (q, q̇)) [µs]."""
+    """Per-call time of `robot.update` (all model terms for one (q, q̇)) [µs], beside the
+    bare Pinocchio calls it makes on the same model and chain states (`bare_pinocchio_*`),
+    alternating so both see the same machine."""
+    import pinocchio as pin
+
     rng = np.random.default_rng(seed)
     Q = random_configurations(robot, calls, rng)
     Qd = rng.normal(0.0, 0.5, size=Q.shape)
+    chain = [robot.chain_state(q, qd) for q, qd in zip(Q, Qd, strict=True)]
+    model, data = robot.model, robot.model.createData()
+    frame, world = model.getFrameId("tip"), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+    def bare(i: int) -> None:
+        xi, xi_dot, _Jm, Jm_dot = chain[i]
+        pin.computeAllTerms(model, data, xi, xi_dot)
+        pin.getFrameJacobian(model, data, frame, world)
+        pin.forwardKinematics(model, data, xi, xi_dot, Jm_dot @ Qd[i])
+        pin.updateFramePlacement(model, data, frame)
+        pin.getFrameClassicalAcceleration(model, data, frame, world)
+
     for i in range(min(200, calls)):  # warm caches and allocators
         robot.update(Q[i], Qd[i])
-    samples = []
+        bare(i)
+    ours, theirs = [], []
     clock = time.perf_counter
-    for q, qd in zip(Q, Qd, strict=True):
+    for i in range(calls):
         t0 = clock()
-        robot.update(q, qd)
-        samples.append(clock() - t0)
-    return _percentiles_us(samples)
+        robot.update(Q[i], Qd[i])
+        t1 = clock()
+        bare(i)
+        t2 = clock()
+        ours.append(t1 - t0)
+        theirs.append(t2 - t1)
+    out = _percentiles_us(ours)
+    baseline = _percentiles_us(theirs)
+    out["bare_pinocchio_p50"], out["bare_pinocchio_p99"] = baseline["p50"], baseline["p99"]
+    out["ratio_p50"] = out["p50"] / baseline["p50"]
+    return out
 
 
 def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: int = 0) -> float:
@@ -89,6 +114,10 @@ def run_bench(
     if "control" in only:
         say("control step: estimate + model + control + allocation (3000 frames)…")
         out["control_step_us"] = bench_control_step(robot)
+        # Beside the bare Pinocchio calls the step makes (one model update's), same run.
+        bare = bench_model_update(robot, 2000)["bare_pinocchio_p50"]
+        out["control_step_us"]["bare_pinocchio_p50"] = bare
+        out["control_step_us"]["ratio_p50"] = out["control_step_us"]["p50"] / bare
     if "loop" in only:
         say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
         out["loop"] = bench_loop(robot, 500.0, loop_seconds, realtime)
@@ -162,7 +191,10 @@ def format_report(result: dict[str, Any]) -> str:
     out(f"robot {result['robot']}: nq {result['nq']}, chain joints {result['chain_joints']}")
     if "model_update_us" in result:
         mu = result["model_update_us"]
-        out(f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}")
+        out(
+            f"model_update_us   p50 {mu['p50']:8.1f}   p99 {mu['p99']:8.1f}   bare Pinocchio "
+            f"calls p50 {mu['bare_pinocchio_p50']:.1f}: ratio {mu['ratio_p50']:.1f} (goal ≤ 2)"
+        )
     if "fk_batch_per_s" in result:
         out(f"fk_batch_per_s    {result['fk_batch_per_s']:,.0f}")
     if "plant_realtime_factor" in result:
@@ -180,7 +212,10 @@ def format_report(result: dict[str, Any]) -> str:
         )
     if "control_step_us" in result:
         cs = result["control_step_us"]
-        out(f"control_step_us   p50 {cs['p50']:8.1f}   p99 {cs['p99']:8.1f}")
+        out(
+            f"control_step_us   p50 {cs['p50']:8.1f}   p99 {cs['p99']:8.1f}   bare Pinocchio "
+            f"calls p50 {cs['bare_pinocchio_p50']:.1f}: ratio {cs['ratio_p50']:.1f} (goal ≤ 8)"
+        )
     if "api_state" in result:
         api = result["api_state"]
         out(

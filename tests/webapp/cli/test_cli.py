@@ -122,6 +122,10 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     doc = json.loads(result.stdout)
     for key in ("model_update_us", "zenoh_roundtrip_us"):
         assert doc[key]["p50"] > 0 and doc[key]["p99"] >= doc[key]["p50"]
+    for key in ("model_update_us", "control_step_us"):  # beside the bare Pinocchio calls
+        figures = doc[key]
+        assert figures["bare_pinocchio_p50"] > 0
+        assert figures["ratio_p50"] == pytest.approx(figures["p50"] / figures["bare_pinocchio_p50"])
     rt = doc["zenoh_roundtrip_us"]
     assert rt["baseline_p50"] > 0 and rt["baseline_p99"] >= rt["baseline_p50"]
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
