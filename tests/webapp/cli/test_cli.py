@@ -114,10 +114,10 @@ def test_bad_flag_values_exit_2(args: list[str]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)  # every part of the bench, on a machine that may be slow
+@pytest.mark.timeout(1200)  # every part of the bench (~3 min idle), on a starved machine
 def test_bench_json_is_one_document_with_the_figures() -> None:
     """`sopra bench --json` prints one JSON document on stdout with the measured keys."""
-    result = sopra("bench", "--json", timeout=590)
+    result = sopra("bench", "--json", timeout=1190)
     assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
     for key in ("model_update_us", "zenoh_roundtrip_us"):
