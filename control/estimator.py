@@ -86,15 +86,21 @@ def configuration_from_bodies(description: RobotDescription, bodies: dict[str, B
             raise EstimatorError(f"body {name!r} missing from the frame")
         if not body.valid:
             raise EstimatorError(f"body {name!r} is not valid (occluded)")
-        p = tuple(float(v) for v in body.position_m)
-        w = tuple(float(v) for v in body.wxyz)
-        if len(p) != 3 or len(w) != 4 or not all(map(math.isfinite, p + w)):
+        # Unpacked and summed, not checked value by value: this runs for every body of
+        # every frame on the control thread.
+        try:
+            px, py, pz = map(float, body.position_m)
+            qw, qx, qy, qz = map(float, body.wxyz)
+        except (TypeError, ValueError):
+            raise EstimatorError(f"body {name!r} has a malformed or non-finite pose") from None
+        # NaN and ±inf propagate; a sum that overflows is refused too (no body is 1e308 m off).
+        if not math.isfinite(px + py + pz + qw + qx + qy + qz):
             raise EstimatorError(f"body {name!r} has a malformed or non-finite pose")
-        norm = math.sqrt(sum(v * v for v in w))
+        norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if not 0.9 < norm < 1.1:
             raise EstimatorError(f"body {name!r} quaternion norm {norm:.3f} is not 1")
-        quats.append(tuple(v / norm for v in w))
-        positions.append(p)
+        quats.append((qw / norm, qx / norm, qy / norm, qz / norm))
+        positions.append((px, py, pz))
     q = [0.0] * description.nq
     # Extension along the mount's −z axis (the world's −z when the mount is level).
     mw, mx, my, mz = quats[0]

@@ -130,6 +130,10 @@ CORRUPTIONS = {
     "zero_quaternion": _set("seg1", wxyz=[0.0, 0.0, 0.0, 0.0]),
     "quaternion_norm_2": _set("tip", wxyz=[2.0, 0.0, 0.0, 0.0]),
     "short_position": _set("tip", position_m=[0.0, 0.0]),
+    "long_quaternion": _set("stage", wxyz=[1.0, 0.0, 0.0, 0.0, 0.0]),
+    "text_in_position": _set("seg1", position_m=[0.0, "x", 0.0]),
+    "none_quaternion": _set("tip", wxyz=None),
+    "overflowing_position": _set("stage", position_m=[1e308, 1e308, 0.0]),
 }
 
 
