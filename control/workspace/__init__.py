@@ -1,7 +1,13 @@
-"""Workspace of the arm: Monte Carlo samples of the tip positions the arm can hold, their volume
-(voxel occupancy, and the paper's fitted shells) and a hull mesh. The method and its
-assumptions: docs/architecture.md, "Workspace"."""
+"""Workspace of the arm: Monte Carlo samples of the tip — over the bends the chambers reach
+(forward kinematics, the paper's set) or over the configurations the arm can hold against
+gravity (statics) — their volume (voxel occupancy, and the paper's fitted shells) and a hull
+mesh. The methods and their assumptions: docs/architecture.md, "Workspace"."""
 
+from control.workspace.kinematic import (
+    bend_ranges_rad,
+    in_bend_hexagon,
+    kinematic_configurations,
+)
 from control.workspace.mesh import mesh_contains, surface_mesh, taubin_smooth
 from control.workspace.sampling import (
     PairedSamples,
@@ -31,11 +37,14 @@ __all__ = [
     "PairedSamples",
     "ShellFit",
     "VoxelGrid",
+    "bend_ranges_rad",
     "closed_occupancy",
     "default_voxel_m",
     "feasible",
     "fit_shell",
     "gravity_forces",
+    "in_bend_hexagon",
+    "kinematic_configurations",
     "mesh_contains",
     "paired_tip_samples",
     "potential_energies",

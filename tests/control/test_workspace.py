@@ -271,3 +271,74 @@ def test_more_segments_reach_further_down() -> None:
         P = ws.tip_samples(make_robot(k), 2000, False, seed=0)
         lowest.append(P[:, 2].min())
     assert lowest[0] > lowest[1] > lowest[2]
+
+
+# --- the paper's set: forward kinematics over the chambers' bend ranges ----------------------
+
+
+def test_bend_ranges_are_what_the_chambers_reach_against_the_stiffness(robot: Robot) -> None:
+    """The derived range is a·p_max/k per segment, and the hexagon is exactly the set
+    K⁻¹A·p for chamber pressures p in [0, p_max]³: every such bend lies inside, its corners
+    are reached (one chamber, or two neighbours, at the limit), and just beyond them is out."""
+    rng = np.random.default_rng(3)
+    for i, (seg, radius) in enumerate(
+        zip(robot.description.segments, ws.bend_ranges_rad(robot.description), strict=True)
+    ):
+        assert radius == pytest.approx(
+            seg.chamber_moment_m3 * seg.chamber_pressure_limit_pa / seg.stiffness_nm_per_rad
+        )
+        rows, cols = slice(1 + 2 * i, 3 + 2 * i), slice(3 * i, 3 * i + 3)
+        A = robot.A[rows, cols] / robot.K[1 + 2 * i, 1 + 2 * i]
+        p = rng.uniform(0.0, seg.chamber_pressure_limit_pa, size=(20_000, 3))
+        theta = p @ A.T
+        assert ws.in_bend_hexagon(theta[:, 0], theta[:, 1], radius * (1 + 1e-12)).all()
+        corners = np.array([[1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1], [1, 0, 1]])
+        theta = (corners * seg.chamber_pressure_limit_pa) @ A.T
+        np.testing.assert_allclose(np.hypot(theta[:, 0], theta[:, 1]), radius, rtol=1e-12)
+        beyond = 1.001 * theta
+        assert not ws.in_bend_hexagon(beyond[:, 0], beyond[:, 1], radius).any()
+
+
+def test_kinematic_samples_fill_the_hexagons_uniformly(robot: Robot) -> None:
+    """Bends uniform over each segment's hexagon (the share within half its circumradius is
+    that of the areas: π/(6√3)), q_p 0 locked and uniform over the stroke with the joint; one seed
+    gives the same bends in both modes."""
+    n = 40_000
+    locked = ws.kinematic_configurations(robot, n, False, seed=5)
+    with_p = ws.kinematic_configurations(robot, n, True, seed=5)
+    np.testing.assert_array_equal(locked[:, 1:], with_p[:, 1:])
+    assert (locked[:, 0] == 0.0).all()
+    stroke = robot.description.prismatic.stroke_m
+    assert with_p[:, 0].min() >= 0.0 and with_p[:, 0].max() <= stroke
+    assert abs(with_p[:, 0].mean() - stroke / 2) < 0.01 * stroke
+    for i, radius in enumerate(ws.bend_ranges_rad(robot.description)):
+        tx, ty = locked[:, 1 + 2 * i], locked[:, 2 + 2 * i]
+        assert ws.in_bend_hexagon(tx, ty, radius).all()
+        inner = np.mean(np.hypot(tx, ty) <= 0.5 * radius)
+        assert inner == pytest.approx(math.pi / (6 * math.sqrt(3)), abs=0.01)
+
+
+def test_fk_samples_without_the_stage_lie_on_a_shell_of_nearly_constant_radius(
+    robot: Robot,
+) -> None:
+    """The paper's "hemisphere with only a slightly variable radius": the locked tips keep
+    within ±10 % of one distance from the fitted centre (±6 % here); the stroke makes the
+    volume grow."""
+    Q = ws.kinematic_configurations(robot, 100_000, True, seed=0)
+    with_p = ws.tip_positions(robot, Q)
+    Q[:, 0] = 0.0
+    locked = ws.tip_positions(robot, Q)
+    shell = ws.fit_shell(locked)
+    thickness = (shell.r_outer_m - shell.r_inner_m) / (shell.r_outer_m + shell.r_inner_m)
+    print(f"\nfk locked shell: r {shell.r_inner_m:.3f}–{shell.r_outer_m:.3f} m (±{thickness:.1%})")
+    assert thickness < 0.10
+    grown = ws.fit_shell(with_p)
+    assert grown.hemisphere_volume_m3 > 1.5 * shell.hemisphere_volume_m3
+    assert ws.voxel_volume(with_p, ws.default_voxel_m(with_p)) > 1.5 * ws.voxel_volume(
+        locked, ws.default_voxel_m(locked)
+    )
+
+
+def test_kinematic_sampling_rejects_bad_arguments(robot: Robot) -> None:
+    with pytest.raises(ValueError, match="n must be"):
+        ws.kinematic_configurations(robot, 0, True, seed=0)

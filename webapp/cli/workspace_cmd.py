@@ -45,6 +45,7 @@ def cmd_workspace(args: argparse.Namespace) -> int:
             seed=args.seed,
             workers=args.workers,
             progress=progress,
+            method=args.method,
         )
     print(json.dumps(result) if args.json else format_report(result))
     return 0
@@ -54,9 +55,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "workspace",
         help="workspace volume with and without the prismatic joint (paper: +116 %%)",
-        description="Monte Carlo samples of the tip over the configurations the pressure limits "
-        "can hold against stiffness and gravity; volumes by voxel occupancy and by the paper's "
-        "fitted shells, with and without the prismatic joint, beside the paper's ×2.2.",
+        description="Monte Carlo samples of the tip with and without the prismatic joint, "
+        "beside the paper's ×2.2. Two sample sets: fk, the paper's method (forward kinematics "
+        "over each segment's bends within the range its chambers reach at their pressure limit "
+        "against its stiffness, no gravity; figure: the paper's fitted shells), and statics "
+        "(the configurations the pressure limits can hold against stiffness and gravity; "
+        "figure: voxel occupancy). Both are measured; --method chooses whose figure is the "
+        "result's ratio.",
+    )
+    p.add_argument(
+        "--method",
+        choices=("fk", "statics"),
+        default="fk",
+        help="whose figure is the ratio: fk (the paper's method, default) or statics",
     )
     add_common(p, json_output=True)
     p.add_argument(

@@ -136,26 +136,39 @@ def _section_workspace(r: dict[str, Any]) -> list[str]:
         f"×{ratio:.2f} | +{increase:.0f} % |",
     ]
     volumes = r.get("volumes") or {
-        r.get("method", "voxel"): {
+        r.get("estimator", "voxel"): {
             "without_m3": r["volume_without_m3"],
             "with_m3": r["volume_with_m3"],
             "ratio": r["ratio"],
             "increase_pct": r["increase_pct"],
         }
     }
-    for method, v in volumes.items():
-        primary = " (primary)" if method == r.get("method") else ""
+    method = r.get("method", "statics")
+    for estimator, v in volumes.items():
+        primary = " (the figure)" if estimator == r.get("estimator") else ""
         ratio_s = "–" if v.get("ratio") is None else f"×{v['ratio']:.2f}"
         inc_s = "–" if v.get("increase_pct") is None else _pct(v["increase_pct"])
         lines.append(
-            f"| ours: {method}{primary} | {v['without_m3'] * 1e3:.3f} L | "
+            f"| ours, {method}: {estimator}{primary} | {v['without_m3'] * 1e3:.3f} L | "
             f"{v['with_m3'] * 1e3:.3f} L | {ratio_s} | {inc_s} |"
+        )
+    for other, figures in r.get("methods", {}).items():
+        if other == method or figures.get("ratio") is None:
+            continue
+        lines.append(
+            f"| ours, {other}: {figures['estimator']} (beside) | "
+            f"{figures['volume_without_m3'] * 1e3:.3f} L | {figures['volume_with_m3'] * 1e3:.3f} L"
+            f" | ×{figures['ratio']:.2f} | {_pct(figures['increase_pct'])} |"
         )
     lines += [
         "",
         f"{r.get('samples', '?'):,} samples per mode, seed {r.get('seed', '?')}, "
-        f"{r.get('seconds', float('nan')):.1f} s. The workspace is the model's (actuator-"
-        "feasible static configurations), not the plant's.",
+        f"{r.get('seconds', float('nan')):.1f} s. The workspace is the model's, not the "
+        "plant's: fk is forward kinematics over the bends the chambers reach without gravity "
+        "(the paper's method; bend ranges "
+        + ", ".join(f"{b:.2f}" for b in r.get("bend_ranges_rad", []))
+        + " rad, derived from the description), statics the configurations the pressure "
+        "limits hold against gravity.",
     ]
     if r.get("explanation"):
         lines += ["", str(r["explanation"])]

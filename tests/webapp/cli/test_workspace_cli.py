@@ -31,7 +31,9 @@ def test_json_document_is_consistent() -> None:
     for key in (*KEYS, "seconds"):
         assert key in doc
     assert doc["samples"] == 20000 and doc["segments"] == 2
-    assert doc["method"] == "voxel" and doc["paper_method"] == "shell_fit"
+    # The paper's method by default: fk samples, hemispherical shells; statics beside it.
+    assert doc["method"] == "fk" and doc["paper_method"] == "fk"
+    assert doc["estimator"] == "hemispherical_shell"
     assert 0 < doc["volume_without_m3"] < doc["volume_with_m3"]
     assert doc["ratio"] == pytest.approx(doc["volume_with_m3"] / doc["volume_without_m3"])
     assert doc["increase_pct"] == pytest.approx(100.0 * (doc["ratio"] - 1.0))
@@ -40,15 +42,31 @@ def test_json_document_is_consistent() -> None:
         v = doc["volumes"][name]
         assert v["ratio"] == pytest.approx(v["with_m3"] / v["without_m3"])
         assert v["increase_pct"] == pytest.approx(100.0 * (v["ratio"] - 1.0))
-    assert doc["volumes"]["voxel"]["with_m3"] == doc["volume_with_m3"]
+    assert doc["volumes"]["hemispherical_shell"]["with_m3"] == doc["volume_with_m3"]
+    assert doc["methods"]["fk"]["ratio"] == doc["ratio"]
+    statics = doc["methods"]["statics"]
+    assert statics["estimator"] == "voxel" and statics["ratio"] > 1.0
+    assert len(doc["bend_ranges_rad"]) == 2 and all(b > 0 for b in doc["bend_ranges_rad"])
     assert doc["seconds"] > 0
+
+
+def test_statics_method_makes_the_statics_figure_the_ratio() -> None:
+    """--method statics: the same two sets, the statics voxel figure as the ratio."""
+    result = sopra("--samples", "5000", "--method", "statics", "--json")
+    assert result.returncode == 0, result.stderr
+    doc = json.loads(result.stdout)
+    assert doc["method"] == "statics" and doc["estimator"] == "voxel"
+    assert doc["ratio"] == doc["methods"]["statics"]["ratio"]
+    assert doc["volume_with_m3"] == doc["volumes"]["voxel"]["with_m3"]
+    assert doc["methods"]["fk"]["ratio"] is not None
 
 
 def test_table_names_the_paper_method_and_its_figure() -> None:
     """The printed table says which volume is the paper's method and shows ×2.2 / +116 %."""
     result = sopra("--samples", "5000", "--segments", "1")
     assert result.returncode == 0, result.stderr
-    assert "paper's method" in result.stdout
+    assert "hemispherical shell (paper's)" in result.stdout and "method fk" in result.stdout
+    assert "bend ranges (derived" in result.stdout and "beside it, statics" in result.stdout
     assert "×2.2" in result.stdout and "+116 %" in result.stdout
     assert "1 segments" in result.stdout or "1 segment" in result.stdout
 
@@ -69,7 +87,7 @@ def test_out_writes_the_cross_sections(tmp_path: Path) -> None:
     result = sopra("--samples", "3000", "--out", str(out), "--json", timeout=300)
     assert result.returncode == 0, result.stderr
     doc = json.loads(result.stdout)
-    for name in ("workspace_xz.png", "workspace_segments_xz.png"):
+    for name in ("workspace_xz.png", "workspace_xz_statics.png", "workspace_segments_xz.png"):
         path = out / name
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert str(path) in doc["figures"]
@@ -85,10 +103,12 @@ def test_out_writes_the_cross_sections(tmp_path: Path) -> None:
         ("--segments", "0"),
         ("--segments", "5"),
         ("--workers", "0"),
+        ("--method", "voxel"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(args: tuple[str, ...]) -> None:
-    """Bad --samples, --segments out of 1–4, bad --workers: exit 2, one error line, no JSON."""
+    """Bad --samples, --segments out of 1–4, bad --workers or --method: exit 2, one error
+    line, no JSON."""
     result = sopra(*args, "--json")
     assert result.returncode == 2
     assert result.stdout == ""
