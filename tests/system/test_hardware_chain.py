@@ -7,6 +7,7 @@ server shows is taken relative to the mount."""
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
@@ -17,11 +18,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from sopra_test_support import free_port, process_running, wait_for
+from sopra_test_support import REPO, free_port, process_running, wait_for
 
-from control.description import DEFAULT_DESCRIPTION_PATH, load_description
+from control.description import DEFAULT_DESCRIPTION_PATH
 from hw.qualisys.config import load_qualisys_settings
-from webapp.experiments.tracking import run_tracking
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = "hwchain"
@@ -167,13 +167,24 @@ def test_sigterm_stops_the_server_and_every_child(chain: Chain) -> None:
 @pytest.mark.timeout(900)  # 2 × 48 s of trajectories in real time, and their start-ups
 def test_tracking_through_the_hardware_is_within_1_5x_of_zenoh() -> None:
     """Helix, circle and line through the real bridges track within 1.5× the mean tip error of
-    the same runs through `sopra bridge sim` (SIMULATION, default mismatch and noise)."""
-    description = load_description()
+    the same runs through `sopra bridge sim` (SIMULATION, default mismatch and noise). Each
+    runs as `sopra experiment tracking` runs for a user: its own process, whose loop and
+    Zenoh threads get the scheduling `sopra serve`'s do."""
     shapes = ["helix", "circle", "line"]
-    results = {
-        path: run_tracking(description, path=path, shapes=shapes, locked=False)
-        for path in ("zenoh", "hardware")
-    }
+    results = {}
+    for path in ("zenoh", "hardware"):
+        done = subprocess.run(
+            [
+                *[sys.executable, "-m", "webapp.cli", "experiment", "tracking"],
+                *[f"--through-{path}", "--no-locked", "--json"],
+            ],
+            capture_output=True,
+            text=True,
+            timeout=420,
+            cwd=REPO,
+        )
+        assert done.returncode == 0, done.stderr[-3000:]
+        results[path] = json.loads(done.stdout)
     for name in shapes:
         zenoh, hardware = (results[p][name]["mean_tip_error_m"] for p in ("zenoh", "hardware"))
         print(

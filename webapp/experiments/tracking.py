@@ -39,6 +39,7 @@ from hw.sim.config import PlantConfig
 from webapp.core.bridges import bridge_commands, free_port, stop_children
 from webapp.core.control_loop import ControlLoop
 from webapp.core.runtime import ServeSettings
+from webapp.core.scheduling import spawning_at
 from webapp.experiments.lockstep import Lockstep, Log
 
 Array = NDArray[np.float64]
@@ -111,7 +112,10 @@ async def _run_live_async(
         loop,
         on_mocap=lambda f, _t: frames.append(f),
     )
-    link.start()
+    # As `sopra serve` opens it: Zenoh's threads (if this is the process's first session)
+    # under SCHED_FIFO below the loop, so a loaded machine does not starve the link.
+    with spawning_at():
+        link.start()
     settings = ServeSettings(
         zenoh_listen=(endpoint,),
         robot=keys.robot,
