@@ -2,6 +2,7 @@
 puts it there when it loads this file), so test modules and conftests anywhere below import
 the shared helpers as `sopra_test_support`."""
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -30,3 +31,20 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         where = item.path.relative_to(_TESTS).as_posix()
         if any(where == p or where.startswith(p + "/") for p in _SYSTEM):
             item.add_marker(pytest.mark.system)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _zenoh_threads_as_sopra_serve_starts_them() -> Iterator[None]:
+    """The first Zenoh session of this process, opened inside `spawning_at` as `sopra serve`
+    opens its link: Zenoh's thread pools belong to the process and keep the scheduling of the
+    thread that started them, so every in-process server of the tests then runs its link the
+    way the served one does (SCHED_FIFO below the loop where the OS allows, else normal).
+    Without it the first test's normal-priority pools starve behind the bridges (SCHED_FIFO)
+    and other load, and a loaded machine drops the in-process server's commands."""
+    from hw.session import ZenohSettings, open_session
+    from webapp.core.scheduling import spawning_at
+
+    with spawning_at():
+        session = open_session(ZenohSettings())
+    yield
+    session.close()

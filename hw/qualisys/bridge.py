@@ -68,7 +68,9 @@ class MissingBodiesError(RuntimeError):
 # --- conversion (pure) -----------------------------------------------------------------------
 def wxyz_from_qtm_rotation(m: Sequence[float]) -> list[float] | None:
     """Unit quaternion (w, x, y, z), w ≥ 0, of QTM's column-major rotation matrix
-    (m[3c + r] = R[r][c]); None when `m` is not a rotation (|q| off by > QUAT_NORM_TOL)."""
+    (m[3c + r] = R[r][c]); None when `m` is not a rotation by the quaternion's norm (|q| off
+    by > QUAT_NORM_TOL). A reflection whose quaternion happens to have norm 1 is not caught:
+    QTM sends rotations, and a determinant per body would cost the frame a third more."""
     return _wxyz(*m)
 
 

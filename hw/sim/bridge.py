@@ -25,6 +25,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,11 @@ from hw.sim.plant import SimPlant
 
 _log = logging.getLogger(__name__)
 MAX_CATCH_UP_S = 0.05
+MAX_SLEEP_S = 0.02
+"""Longest sleep between wake-ups [s]: stop() is noticed, and a slow rate never looks like
+a stall (below `MAX_CATCH_UP_S`)."""
+COMMAND_BACKLOG = 1000
+"""Commands kept for their steps; a stalled plant drops the oldest (1 s at 1 kHz)."""
 WATCHDOG_FAULT = "command timeout: vented"
 
 
@@ -83,7 +89,15 @@ class SimBridge:
         self.mocap = MocapSynth(
             self.plant, self.plant_config, np.random.default_rng(self.settings.seed)
         )
-        self.link = BridgeLink(zenoh_settings, keys, self.plant.robot.n_channels)
+        # Every command with its arrival, applied at its own step (a wake-up runs several steps:
+        # the newest command alone would lose those that arrived in between).
+        self._commands: deque[tuple[ValveCommand, int]] = deque(maxlen=COMMAND_BACKLOG)
+        self.link = BridgeLink(
+            zenoh_settings,
+            keys,
+            self.plant.robot.n_channels,
+            on_command=lambda cmd, arrival_ns: self._commands.append((cmd, arrival_ns)),
+        )
         self.fault: str | None = WATCHDOG_FAULT  # vented until the first valid command
         self.applied_seq = 0
         self._last_seen: tuple[ValveCommand, int] | None = None
@@ -96,11 +110,11 @@ class SimBridge:
         self._stop.set()
 
     def _apply_commands(self, now_ns: int) -> None:
-        """Apply the newest command if it had arrived by `now_ns` (a step's monotonic time)."""
-        latest = self.link.latest_command
-        if latest is not None and latest is not self._last_seen and latest[1] <= now_ns:
-            self._last_seen = latest
-            cmd, _arrival = latest
+        """Apply, in order, the commands that had arrived by `now_ns` (a step's monotonic time)."""
+        commands = self._commands
+        while commands and commands[0][1] <= now_ns:
+            self._last_seen = commands.popleft()
+            cmd, _arrival = self._last_seen
             self.plant.command(cmd.pressure_pa, cmd.gripper_closed)
             self.applied_seq = cmd.seq
             if self.fault is not None:
@@ -166,7 +180,7 @@ class SimBridge:
 
     def _sleep_until_due(self, start_ns: int, sim_t: float, dt: float, next_s: float) -> None:
         """Sleep until the next step that is due on the wire (`next_s`, plant time [s]), the
-        next pending frame's release, or a new fault request; at most 50 ms (stop checks)."""
+        next pending frame's release, or a new fault request; at most `MAX_SLEEP_S`."""
         wake_ns = start_ns + round(max(next_s, sim_t + dt) * 1e9)
         due_wall_ns = self.mocap.next_due_ns()
         if due_wall_ns is not None:
@@ -178,7 +192,7 @@ class SimBridge:
             wake_ns = min(wake_ns, start_ns + round((sim_t + dt) * 1e9))  # requests promptly
         wait_s = (wake_ns - time.monotonic_ns()) * 1e-9
         if wait_s > 0:
-            time.sleep(min(wait_s, 0.05))  # cheaper than an Event's timed wait
+            time.sleep(min(wait_s, MAX_SLEEP_S))  # cheaper than an Event's timed wait
 
     def _publish_valve_state(self, t_ns: int) -> None:
         self.link.publish_valve_state(

@@ -312,6 +312,9 @@ def _bare_load(document: bytes, seconds: float) -> dict[str, Any]:
         parent, child = ctx.Pipe(duplex=False)
         gen = ctx.Process(target=_load_process, args=(port, seconds, CONNECTIONS, None, child))
         gen.start()
+        child.close()  # ours: so a generator that dies ends recv() instead of hanging it
+        if not parent.poll(seconds + START_TIMEOUT_S):
+            raise RuntimeError("the load generator sent no result")
         load: dict[str, Any] = parent.recv()
         gen.join(10)
         return load
@@ -347,7 +350,7 @@ def bench_api_state(
     return {
         "rps": rps,
         "bare_rps": bare_rps,
-        "ratio_to_bare": rps / bare_rps if bare_rps > 0 else 0.0,
+        "ratio_to_bare": rps / bare_rps if bare_rps > 0 else None,
         "bare_errors": bare["errors"],
         "seconds": seconds,
         "connections": CONNECTIONS,

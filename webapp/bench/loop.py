@@ -59,12 +59,19 @@ def bench_control_step(
     realtime: run under the loop's SCHED_FIFO priority, if permitted (in a thread of its own).
     """
     if realtime:
-        out: list[dict[str, float]] = []
-        worker = threading.Thread(
-            target=lambda: out.append(_paced_steps_at_loop_priority(robot, steps, period_s))
-        )
+        out: list[dict[str, float] | BaseException] = []
+
+        def work() -> None:
+            try:
+                out.append(_paced_steps_at_loop_priority(robot, steps, period_s))
+            except BaseException as exc:  # raised again on the calling thread
+                out.append(exc)
+
+        worker = threading.Thread(target=work)
         worker.start()
         worker.join()
+        if isinstance(out[0], BaseException):
+            raise out[0]
         return out[0]
     return _control_steps(robot, steps, period_s)
 

@@ -226,7 +226,9 @@ def format_report(result: dict[str, Any]) -> str:
         )
         out(
             f"  a bare FastAPI app returning the same JSON, same load, same run: "
-            f"{api['bare_rps']:,.0f} requests/s; ratio {api['ratio_to_bare']:.2f} (goal ≥ 0.5)"
+            f"{api['bare_rps']:,.0f} requests/s; ratio "
+            + ("–" if api["ratio_to_bare"] is None else f"{api['ratio_to_bare']:.2f}")
+            + " (goal ≥ 0.5)"
         )
         out(
             f"  loop ({api['loop_scheduling']}) deadline misses: "
