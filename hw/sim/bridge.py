@@ -5,9 +5,9 @@ One thread paces the plant against the clock (fixed 1 ms steps, catching up by a
 `MAX_CATCH_UP_S` after a stall), applies the newest valid command, publishes mocap frames at
 the mocap rate and valve state at the valve rate. It wakes only when something is due on the
 wire (a capture, a frame whose latency has passed, a valve state) and then runs the steps
-since its last wake in one go, each step at its own time: a command counts from the step
-after its arrival, a capture is stamped with its step's time. So the plant is the same as
-one stepped on time at 1 kHz, for ~400 wake-ups a second instead of 1000 (on a VM each
+since its last wake in one go, each step at its own time: every command, in order, counts
+from the step after its arrival, a capture is stamped with its step's time. So the plant is
+the same as one stepped on time at 1 kHz, for ~400 wake-ups a second instead of 1000 (on a VM each
 wake-up costs more than a plant step). Wire stamps (`t_ns`) are wall-clock time
 (`time.time_ns`), comparable across machines with synchronized clocks.
 

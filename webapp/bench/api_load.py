@@ -35,6 +35,8 @@ from typing import Any
 
 import msgspec
 
+from webapp.bench.children import end_by_stdin
+
 VIEWER_CLIENTS = 4
 PACED_RPS = 1000.0
 """A steady request rate beside full load: misses are also measured with requests paced at it."""
@@ -319,13 +321,7 @@ def _bare_load(document: bytes, seconds: float) -> dict[str, Any]:
         gen.join(10)
         return load
     finally:
-        if proc.stdin is not None:
-            proc.stdin.close()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        end_by_stdin(proc, 10.0)
 
 
 def bench_api_state(

@@ -32,6 +32,7 @@ from hw.festo.config import FestoSettings
 from hw.festo.terminal import FestoCycle, decode_inputs, limits_mbar, setpoint_registers
 from hw.keys import Keys
 from hw.session import ZenohSettings
+from webapp.bench.children import end_by_stdin
 from webapp.bench.loop import FloorProcess
 
 
@@ -196,13 +197,7 @@ def bench_festo_cycle(
 
         timed, (before, after, floor_fraction) = asyncio.run(main())
     finally:
-        if emulator.stdin is not None:
-            emulator.stdin.close()
-        try:
-            emulator.wait(5)
-        except subprocess.TimeoutExpired:
-            emulator.kill()
-            emulator.wait(5)
+        end_by_stdin(emulator, 5.0)
     ticks = after.ticks - before.ticks
     return FestoCycleBench(
         **timed,

@@ -27,6 +27,7 @@ from hw.keys import Keys
 from hw.link import BridgeLink, Link
 from hw.messages import ValveCommand, ValveState
 from hw.session import ZenohSettings, open_session
+from webapp.bench.children import end_by_stdin
 
 
 def _free_port() -> int:
@@ -157,12 +158,7 @@ async def _measure(pings: int, n_channels: int, robot: str) -> dict[str, float]:
                 if us is not None:
                     samples[kind].append(us)
     finally:
-        if echo.stdin is not None:
-            echo.stdin.close()
-        try:
-            echo.wait(5)
-        except subprocess.TimeoutExpired:
-            echo.kill()
+        end_by_stdin(echo, 5.0)
         sub.undeclare()
         pub.undeclare()
         session.close()
