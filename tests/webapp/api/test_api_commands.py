@@ -24,8 +24,9 @@ def test_put_target_moves_the_tip(arm: httpx.Client) -> None:
     assert r.json()["position_m"] == pytest.approx(goal)
     assert arm.get("/api/state").json()["target_position_m"] == pytest.approx(goal)
     assert arm.get("/api/target").json()["position_m"] == pytest.approx(goal)
+    # As long as a client would wait: ~1 s idle; a starved machine moves the arm slower.
     wait_for(
-        lambda: np.linalg.norm(np.subtract(tip(arm), goal)) < 0.006, 5.0, "the tip at the target"
+        lambda: np.linalg.norm(np.subtract(tip(arm), goal)) < 0.006, 30.0, "the tip at the target"
     )
 
 
