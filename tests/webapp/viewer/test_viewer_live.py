@@ -147,15 +147,20 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     second above it; each redraw is one vertex buffer per mesh (no mesh is sent anew). The
     initial camera looks at the arm from about 0.6 m.
 
-    The lower bound is taken of the ticks that had new telemetry to show (the viewer's
-    `redraws + skipped_invisible` over the same seconds): on an idle machine that is the
-    rate itself; on a starved one the viewer cannot redraw more often than it ticks."""
+    The lower bound is taken of what this machine let through in the same seconds: the ticks
+    that had new telemetry to show (the viewer's `redraws + skipped_invisible`), and the
+    websocket frames the browser received (viser sends one window of messages per frame and
+    keeps only the newest update of a mesh for a reader that falls behind, so a starved
+    reader gets the newest arm in each frame, not every redraw). On an idle machine both
+    exceed the rate."""
     viewer = live.viewer
     assert viewer is not None
     rate = viewer.rate_hz
     warm_s, window_s = 0.75, 2.0
 
-    async def scenario() -> tuple[list[float], list[float], list[Msg], float, Stats, Stats]:
+    async def scenario() -> tuple[
+        list[float], list[float], list[Msg], float, Stats, Stats, list[float]
+    ]:
         async with BrowserClient(port(live)) as a:
             look = await a.wait_for(lambda m: m["type"] == "SetCameraLookAtMessage")
             position = await a.wait_for(lambda m: m["type"] == "SetCameraPositionMessage")
@@ -176,16 +181,18 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
                 for t, m in a.received
                 if t >= t_live and m["type"] == "MeshMessage" and m["name"].startswith("/arm")
             ]
-            return segments, rigid, new_meshes, t1 - t0, before, after
+            frames = [t for t in a.frames if t0 <= t < t1]
+            return segments, rigid, new_meshes, t1 - t0, before, after, frames
 
     try:
-        segments, rigid, new_meshes, seconds, before, after = asyncio.run(scenario())
+        segments, rigid, new_meshes, seconds, before, after, frames = asyncio.run(scenario())
     finally:
         live.wait(lambda: np.linalg.norm(tip(live) - live.home) < 0.005, "the tip home", 10.0)
     redraws = after["redraws"] - before["redraws"]
     skipped = after["skipped_invisible"] - before["skipped_invisible"]
     fresh_hz = (redraws + skipped) / seconds
     received_hz = len(segments) / seconds
+    frames_hz = len(frames) / seconds
     # Whole seconds from half a period before the first update: arrival jitter of less than
     # half a period moves no update across a boundary.
     start = segments[0] - 0.5 / rate
@@ -193,12 +200,13 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     print(
         f"\nmoving arm: {received_hz:.1f} arm-mesh updates/s received, viewer "
         f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s, "
-        f"{fresh_hz:.1f} ticks/s with new telemetry (rate {rate:g} Hz); per second "
+        f"{fresh_hz:.1f} ticks/s with new telemetry, {frames_hz:.1f} websocket frames/s "
+        f"received (rate {rate:g} Hz); per second "
         f"{per_second}; redraw "
         f"{after['update_ms']['p50']:.2f} ms (p99 {after['update_ms']['p99']:.2f}), CPU "
         f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f})"
     )
-    assert received_hz >= 0.6 * min(rate, fresh_hz), (received_hz, fresh_hz)
+    assert received_hz >= 0.6 * min(rate, fresh_hz, frames_hz), (received_hz, fresh_hz, frames_hz)
     assert max(per_second) <= rate + 1
     assert received_hz <= rate + 1
     assert abs(len(rigid) - len(segments)) <= 1  # one vertex buffer per mesh and redraw

@@ -62,11 +62,13 @@ def is_gui_value(uuid: str, value: object) -> Callable[[Msg], bool]:
 
 
 class BrowserClient:
-    """One connected fake browser; every message received is kept with its arrival time."""
+    """One connected fake browser; every message received is kept with its arrival time, and
+    every websocket frame's arrival time (viser sends one window of messages per frame)."""
 
     def __init__(self, port: int) -> None:
         self.url = f"ws://127.0.0.1:{port}"
         self.received: list[tuple[float, Msg]] = []
+        self.frames: list[float] = []
         self._ws: Any = None
         self._reader: asyncio.Task[None] | None = None
         self._new = asyncio.Event()
@@ -102,6 +104,7 @@ class BrowserClient:
     async def _read(self) -> None:
         async for data in self._ws:
             now = time.monotonic()
+            self.frames.append(now)
             for msg in decode_frame(data):
                 self.received.append((now, msg))
             self._new.set()
