@@ -15,12 +15,18 @@ from control.description import RobotDescription
 # convention (the lab's nominal x row has the opposite sign). Used as the plant's true
 # chamber directions instead of the nominal [[1, −½, −½], [0, √3/2, −√3/2]].
 MEASURED_CHAMBER_MATRIX = ((0.928, -0.486, -0.484), (0.009, 0.856, -0.802))
+ARM_MODELS = ("pcc", "rod")
 
 
 @dataclass(frozen=True)
 class PlantConfig:
     """What makes the simulated arm differ from the controller's model, and its noise."""
 
+    arm_model: str = "pcc"
+    """`pcc`: the controller's constant-curvature model; `rod`: each segment `rod_links`
+    elastic links (hw/sim/rod.py), not held to an arc."""
+    rod_links: int = 10
+    """Links per segment of the rod model."""
     dt_s: float = 0.001
     """Fixed integration step [s] (semi-implicit Euler)."""
     mass_scale: float = 1.10
@@ -63,9 +69,15 @@ class PlantConfig:
     """Extra mass hanging at the tip (payload experiments) [kg]."""
 
     def __post_init__(self) -> None:
+        if self.arm_model not in ARM_MODELS:
+            raise ValueError(
+                f"plant.arm_model: one of {', '.join(ARM_MODELS)}, got {self.arm_model!r}"
+            )
+        if not isinstance(self.rod_links, int) or not 1 <= self.rod_links <= 100:
+            raise ValueError(f"plant.rod_links: an integer in [1, 100], got {self.rod_links!r}")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool):
+            if isinstance(value, bool | str):
                 continue
             if not math.isfinite(value) or value < 0:
                 raise ValueError(f"plant.{f.name}: must be finite and >= 0, got {value}")
@@ -95,7 +107,7 @@ class PlantConfig:
         base.update(overrides)
         return cls(**base)
 
-    def summary(self) -> dict[str, float | bool]:
+    def summary(self) -> dict[str, float | bool | str]:
         """Mismatch and noise figures, for experiment reports."""
         return dataclasses.asdict(self)
 

@@ -1,10 +1,17 @@
-"""The simulated arm: the full model with the plant's own parameters, integrated at a fixed step.
+"""The simulated arm: a model with the plant's own parameters, integrated at a fixed step.
+
+Two arm models (`PlantConfig.arm_model`): `pcc`, the controller's own PCC model with the
+plant's parameters, and `rod`, each segment N elastic links (hw/sim/rod.py), whose shape under
+gravity and load is not an arc. Everything else (valves, PAMs, shaft, contact, gripper) is the
+same for both.
 
 Per step (semi-implicit Euler, dt ≤ 1 ms):
   valves    ṗ = clip((p_set − p)/τ_v, ±slew), p ∈ [0, limit] per channel;
   PAMs      the actuation-mode weight w ∈ [0, 1] (1 = contraction curve) follows the
             velocity rule of eq. 2 with a lag, so the hysteresis has memory at standstill;
-  arm       B q̈ = A p − K q − D q̇ − c − g − e(w) − friction + J_tipᵀ f_tip;
+  arm       B q̈ = A p − K q − D q̇ − c − g − e(w) − friction + J_tipᵀ f_tip; the rod's
+            K and D are taken at the step's end (linearly implicit: B + dt·D + dt²·K on the
+            left), as its short links' local modes are far faster than 1/dt;
   contact   a penalty spring-damper keeps the tip (or the held object's bottom) above the
             table; a held object's weight hangs on the tip;
   stops     the prismatic joint stops inelastically at 0 and at the stroke.
@@ -23,6 +30,7 @@ from control.linalg import solve
 from control.model import Robot
 from hw.scene import Scene, default_scene
 from hw.sim.config import MEASURED_CHAMBER_MATRIX, PlantConfig, plant_description
+from hw.sim.rod import RodArm
 
 Array = NDArray[np.float64]
 
@@ -37,8 +45,38 @@ def _plant_actuation(robot: Robot, config: PlantConfig) -> Array:
     return A
 
 
+class PccArm:
+    """The controller's PCC model with the plant's parameters; q = [q_p, θx1, θy1, …]."""
+
+    implicit = False
+    """Explicit stiffness and damping: the PCC chain's modes are slow against 1 kHz."""
+
+    def __init__(self, robot: Robot, config: PlantConfig) -> None:
+        self.robot = robot
+        self.nq = robot.nq
+        self.A = _plant_actuation(robot, config)
+        self.K = np.diag(robot.K).copy()
+        self.D = np.diag(robot.D).copy()
+
+    def forward_terms(self, q: Array, q_dot: Array) -> tuple[Array, Array, Array, Array]:
+        return self.robot.forward_terms(q, q_dot)
+
+    def bends(self, q: Array) -> Array:
+        return q
+
+    def tip_position(self, q: Array) -> Array:
+        return self.robot.tip_pose(q)[:3, 3]
+
+    def body_poses(self, q: Array) -> dict[str, Array]:
+        return self.robot.body_poses(q)
+
+
 class SimPlant:
-    """State and stepping of the simulated arm, its valves and its scene."""
+    """State and stepping of the simulated arm, its valves and its scene.
+
+    `q`, `q_dot`, `q_ddot` are the arm model's coordinates (`pcc_q()` gives the PCC
+    coordinates of either: the rod's segments' total bends); q[0] is the stage for both.
+    """
 
     def __init__(
         self,
@@ -47,16 +85,25 @@ class SimPlant:
         scene: Scene | None = None,
     ) -> None:
         self.config = config or PlantConfig()
-        self.robot = Robot(plant_description(description, self.config))
-        self.A = _plant_actuation(self.robot, self.config)
+        true_description = plant_description(description, self.config)
+        self.robot = Robot(true_description)
+        """The PCC model of the plant's parameters (channels, PAM curves, limits)."""
+        self.arm: PccArm | RodArm
+        if self.config.arm_model == "rod":
+            self.arm = RodArm(true_description, self.config.rod_links)
+            self.A = self.arm.S @ _plant_actuation(self.robot, self.config)
+        else:
+            self.arm = PccArm(self.robot, self.config)
+            self.A = self.arm.A
+        self.K, self.D = self.arm.K, self.arm.D
         self.scene = scene if scene is not None else default_scene()
         self.limits_pa = self.robot.pressure_limits_pa.copy()
-        nq, nc = self.robot.nq, self.robot.n_channels
+        nq, nc = self.arm.nq, self.robot.n_channels
         self.t_s = 0.0
         self.q = np.zeros(nq)
         # Vented PAMs: the stage rests at the bottom of its stroke, or where the tip meets the
         # table if that comes first.
-        z_tip_contracted = float(self.robot.tip_pose(self.q)[2, 3])
+        z_tip_contracted = float(self.arm.tip_position(self.q)[2])
         self.q[0] = min(
             description.prismatic.stroke_m, max(0.0, z_tip_contracted - self.scene.table_z_m)
         )
@@ -89,11 +136,15 @@ class SimPlant:
     def accelerations(self, q: Array, q_dot: Array, pressure_pa: Array) -> Array:
         """q̈ of the plant at a state and applied channel pressures (no valve dynamics)."""
         cfg = self.config
-        robot = self.robot
-        B, h, J_tip, p_tip = robot.forward_terms(q, q_dot)
-        tau = self.A @ pressure_pa - robot.K @ q - robot.D @ q_dot - h
+        B, h, J_tip, p_tip = self.arm.forward_terms(q, q_dot)
+        if self.arm.implicit:
+            dt = cfg.dt_s
+            B = B + np.diag(dt * self.D + dt * dt * self.K)
+            tau = self.A @ pressure_pa - self.K * (q + dt * q_dot) - self.D * q_dot - h
+        else:
+            tau = self.A @ pressure_pa - self.K * q - self.D * q_dot - h
         # PAM elastic force with the lagged actuation mode (eq. 2 with memory).
-        pam = robot.pam
+        pam = self.robot.pam
         p0 = (
             self.pam_mode * pam.contraction_pa(q[0])
             + (1.0 - self.pam_mode) * pam.relaxation_pa(q[0])
@@ -125,17 +176,24 @@ class SimPlant:
         return solve(B, tau)
 
     def _bend_limit(self, q: Array, tau: Array) -> None:
-        """Strain stiffening beyond `bend_limit_rad`: keeps every segment well short of the
-        chain's Euler singularity at θ = π·sections, whatever the pressures."""
+        """Strain stiffening beyond `bend_limit_rad` of a segment's total bend: keeps every
+        segment well short of the PCC chain's Euler singularity at θ = π·sections, whatever
+        the pressures (on the rod, the torque acts at each of the segment's joints)."""
         cfg = self.config
+        bends = self.arm.bends(q)
+        stiffening: Array | None = None
         for i in range(self.robot.description.n_segments):
-            tx, ty = q[1 + 2 * i], q[2 + 2 * i]
+            tx, ty = bends[1 + 2 * i], bends[2 + 2 * i]
             theta = math.hypot(tx, ty)
             excess = theta - cfg.bend_limit_rad
             if excess > 0:
+                if stiffening is None:
+                    stiffening = np.zeros(bends.size)
                 scale = cfg.bend_limit_stiffness_nm_per_rad2 * excess * excess / theta
-                tau[1 + 2 * i] -= scale * tx
-                tau[2 + 2 * i] -= scale * ty
+                stiffening[1 + 2 * i] = -scale * tx
+                stiffening[2 + 2 * i] = -scale * ty
+        if stiffening is not None:
+            tau += stiffening if isinstance(self.arm, PccArm) else self.arm.S @ stiffening
 
     def _tip_force(self, p_tip: Array, v_tip: Array) -> Array | None:
         """Payload weight and table contact at the tip [N], or None when there is none."""
@@ -182,8 +240,13 @@ class SimPlant:
 
     def tip_position_m(self) -> Array:
         """The tip's position at the current state [m]."""
-        return self.robot.tip_pose(self.q)[:3, 3]
+        return self.arm.tip_position(self.q)
 
     def body_poses(self) -> dict[str, Array]:
         """T_world_body (4, 4) of the arm's bodies (mount, stage, seg<i>, tip)."""
-        return self.robot.body_poses(self.q)
+        return self.arm.body_poses(self.q)
+
+    def pcc_q(self) -> Array:
+        """The state in PCC coordinates [q_p, θx1, θy1, …] (the rod's: each segment's
+        total bend, which need not be an arc)."""
+        return self.arm.bends(self.q)

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from control import Robot
+from hw.sim.config import PlantConfig
 
 
 def _percentiles_us(samples_s: list[float]) -> dict[str, float]:
@@ -102,10 +103,15 @@ def run_bench(
         say("vectorized forward kinematics (5 × 100000 configurations)…")
         out["fk_batch_per_s"] = bench_fk_batch(robot)
     if "plant" in only:
-        say("simulated plant at 1 kHz (10 × 0.2 simulated seconds)…")
-        plant = bench_plant(robot)
-        out["plant_realtime_factor"] = plant["median"]
-        out["plant_realtime_factor_range"] = [plant["min"], plant["max"]]
+        say("simulated plants at 1 kHz, pcc and rod (10 × 0.2 simulated seconds each)…")
+        plants = bench_plant(robot)
+        pcc, rod = plants["pcc"], plants["rod"]
+        out["plant_realtime_factor"] = pcc["median"]
+        out["plant_realtime_factor_range"] = [pcc["min"], pcc["max"]]
+        out["rod_plant_realtime_factor"] = rod["median"]
+        out["rod_plant_realtime_factor_range"] = [rod["min"], rod["max"]]
+        out["rod_plant_links_per_segment"] = PlantConfig().rod_links
+        out["rod_to_pcc_realtime_ratio"] = rod["median"] / pcc["median"]
     if "zenoh" in only:
         say("Zenoh round trip server → bridge → server beside bare Zenoh (2 × 1000 pings)…")
         from webapp.bench.zenoh_roundtrip import bench_zenoh_roundtrip
@@ -159,28 +165,35 @@ def run_bench(
     return out
 
 
-def bench_plant(robot: Robot, sim_seconds: float = 2.0, runs: int = 10) -> dict[str, float]:
-    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process:
-    the median over `runs` stretches of `sim_seconds / runs` each (a stall of this VM spoils
-    one stretch, not the figure), with the slowest and fastest stretch beside it."""
+def bench_plant(
+    robot: Robot, sim_seconds: float = 2.0, runs: int = 10
+) -> dict[str, dict[str, float]]:
+    """Simulated seconds per wall-clock second of the default plant at 1 kHz, one process,
+    for each arm model (`pcc`, `rod`): the median over `runs` stretches of `sim_seconds /
+    runs` each, the two models' stretches interleaved (a stall of this VM spoils one
+    stretch, not a figure, and both see the same machine), slowest and fastest beside it."""
     from hw.sim.plant import SimPlant
 
-    plant = SimPlant(robot.description)
-    p = np.zeros(robot.n_channels)
-    p[0] = 0.5 * plant.limits_pa[0]
-    p[-1] = 0.8 * plant.limits_pa[-1]
-    plant.command(p, False)
-    plant.step(100)  # warm up
-    steps = max(1, int(sim_seconds / runs / plant.config.dt_s))
-    factors = []
+    plants = {}
+    for model in ("pcc", "rod"):
+        plant = SimPlant(robot.description, PlantConfig(arm_model=model))
+        p = np.zeros(robot.n_channels)
+        p[0] = 0.5 * plant.limits_pa[0]
+        p[-1] = 0.8 * plant.limits_pa[-1]
+        plant.command(p, False)
+        plant.step(100)  # warm up
+        plants[model] = plant
+    dt_s = PlantConfig().dt_s
+    steps = max(1, int(sim_seconds / runs / dt_s))
+    factors: dict[str, list[float]] = {model: [] for model in plants}
     for _ in range(runs):
-        t0 = time.perf_counter()
-        plant.step(steps)
-        factors.append(steps * plant.config.dt_s / (time.perf_counter() - t0))
+        for model, plant in plants.items():
+            t0 = time.perf_counter()
+            plant.step(steps)
+            factors[model].append(steps * dt_s / (time.perf_counter() - t0))
     return {
-        "median": float(np.median(factors)),
-        "min": float(min(factors)),
-        "max": float(max(factors)),
+        model: {"median": float(np.median(f)), "min": float(min(f)), "max": float(max(f))}
+        for model, f in factors.items()
     }
 
 
@@ -200,8 +213,16 @@ def format_report(result: dict[str, Any]) -> str:
     if "plant_realtime_factor" in result:
         lo, hi = result["plant_realtime_factor_range"]
         out(
-            f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (1 kHz, one process; "
-            f"median of 10 stretches of 0.2 s, range {lo:.1f}–{hi:.1f})"
+            f"plant_realtime_factor {result['plant_realtime_factor']:.1f} (pcc plant, 1 kHz, one "
+            f"process; median of 10 stretches of 0.2 s, range {lo:.1f}–{hi:.1f})"
+        )
+    if "rod_plant_realtime_factor" in result:
+        lo, hi = result["rod_plant_realtime_factor_range"]
+        out(
+            f"rod_plant_realtime_factor {result['rod_plant_realtime_factor']:.1f} (rod plant, "
+            f"{result['rod_plant_links_per_segment']} links/segment, stretches interleaved with "
+            f"the pcc plant's, range {lo:.1f}–{hi:.1f}): ×{result['rod_to_pcc_realtime_ratio']:.2f}"
+            " of the pcc plant (goal ≥ 0.5)"
         )
     if "zenoh_roundtrip_us" in result:
         rt = result["zenoh_roundtrip_us"]

@@ -16,6 +16,7 @@ from webapp.cli.common import (
     bridge_scheduling,
     end_with_parent,
     plant_config,
+    plant_label,
     robot_keys,
     stderr,
     zenoh_settings,
@@ -51,7 +52,8 @@ def cmd_bridge_sim(args: argparse.Namespace) -> int:
     stderr(
         f"sopra bridge sim: robot {args.robot}, connecting to {endpoints}; mocap "
         f"{settings.mocap_rate_hz:g} Hz, valve state {settings.valve_rate_hz:g} Hz, watchdog "
-        f"{settings.valve_timeout_s * 1e3:g} ms; plant {'exact' if args.exact else 'with mismatch'}"
+        f"{settings.valve_timeout_s * 1e3:g} ms; {plant_label(plant)} "
+        f"{'exact' if args.exact else 'with mismatch'} (SIMULATION)"
     )
     bridge.run()
     stderr("sopra bridge sim: stopped")

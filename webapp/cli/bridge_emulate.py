@@ -20,6 +20,7 @@ from webapp.cli.common import (
     bridge_scheduling,
     end_with_parent,
     plant_config,
+    plant_label,
     robot_keys,
     stderr,
     zenoh_settings,
@@ -71,7 +72,7 @@ def cmd_bridge_emulate(args: argparse.Namespace) -> int:
     stderr(
         f"sopra bridge emulate: Festo terminal on modbus tcp {args.host}:{modbus_port} (unit "
         f"any), QTM RT on {args.host}:{qtm_port}; mocap {settings.mocap_rate_hz:g} Hz, mount at "
-        f"({x:g}, {y:g}, {z:g}) m turned {yaw_deg:g}°; plant "
+        f"({x:g}, {y:g}, {z:g}) m turned {yaw_deg:g}°; {plant_label(plant)} "
         f"{'exact' if args.exact else 'with mismatch'} (SIMULATION)"
     )
     emulator.run()
@@ -100,9 +101,6 @@ def register(bridge_sub: argparse._SubParsersAction) -> None:
         "--modbus-port", type=int, default=1502, metavar="PORT", help="Modbus TCP (1502)"
     )
     p.add_argument("--qtm-port", type=int, default=22223, metavar="PORT", help="QTM RT (22223)")
-    p.add_argument(
-        "--plant", choices=["pcc"], default="pcc", help="plant model (pcc: the PCC plant)"
-    )
     p.add_argument("--mocap-rate", type=float, default=200.0, metavar="HZ", help="default 200")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument(

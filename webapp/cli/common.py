@@ -7,7 +7,7 @@ import dataclasses
 import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from control.description import DEFAULT_DESCRIPTION_PATH
 from hw.keys import DEFAULT_ROBOT, Keys
@@ -146,12 +146,43 @@ def add_plant_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--exact", action="store_true", help="no mismatch, friction or noise (plant = model)"
     )
+    add_arm_model_flags(parser)
     parser.add_argument("--mocap-noise-m", type=float, default=None, metavar="M", help="position σ")
     parser.add_argument("--mocap-latency-s", type=float, default=None, metavar="S")
     parser.add_argument("--mocap-drop-rate", type=float, default=None, metavar="P")
     parser.add_argument(
         "--payload-kg", type=float, default=None, metavar="KG", help="mass at the tip"
     )
+
+
+def add_arm_model_flags(parser: argparse.ArgumentParser) -> None:
+    """`--plant pcc|rod` and `--rod-links N`: the simulated arm's model."""
+    parser.add_argument(
+        "--plant",
+        choices=["pcc", "rod"],
+        default="pcc",
+        help="the simulated arm: pcc, the controller's constant-curvature model with the "
+        "plant's parameters (default), or rod, each segment N elastic links whose curvature "
+        "under gravity and load is not constant",
+    )
+    parser.add_argument(
+        "--rod-links",
+        type=int,
+        default=10,
+        metavar="N",
+        help="links per segment of --plant rod (10)",
+    )
+
+
+def arm_model_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """PlantConfig fields of `add_arm_model_flags`' flags."""
+    return {"arm_model": args.plant, "rod_links": args.rod_links}
+
+
+def plant_label(config: PlantConfig) -> str:
+    """What the simulated plant is, in a few words, for start-up lines and reports."""
+    model = f"rod ({config.rod_links} links/segment)" if config.arm_model == "rod" else "pcc"
+    return f"{model} plant"
 
 
 def plant_config(args: argparse.Namespace) -> PlantConfig:
@@ -164,5 +195,6 @@ def plant_config(args: argparse.Namespace) -> PlantConfig:
         "mocap_latency_s": args.mocap_latency_s,
         "mocap_drop_rate": args.mocap_drop_rate,
         "payload_kg": args.payload_kg,
+        **arm_model_overrides(args),
     }
     return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})

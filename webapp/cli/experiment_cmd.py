@@ -6,11 +6,18 @@ import argparse
 import json
 from pathlib import Path
 
-from webapp.cli.common import UsageError, add_common, stderr
+from webapp.cli.common import (
+    UsageError,
+    add_arm_model_flags,
+    add_common,
+    arm_model_overrides,
+    stderr,
+)
 
 
 def cmd_experiment_tracking(args: argparse.Namespace) -> int:
     from control.description import load_description
+    from hw.sim.config import PlantConfig
     from webapp.experiments.tracking import format_report, run_tracking
 
     description = load_description(args.config)
@@ -26,6 +33,7 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
         progress=stderr,
         config_path=str(args.config) if args.config else None,
         locked=not args.no_locked,
+        plant=PlantConfig(**arm_model_overrides(args)),
     )
     print(json.dumps(result) if args.json else format_report(result))
     return 0
@@ -33,24 +41,27 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
 
 def cmd_experiment_payload(args: argparse.Namespace) -> int:
     from control.description import load_description
+    from hw.sim.config import PlantConfig
     from webapp.experiments.payload import format_report, max_payload
 
     description = load_description(args.config)
     stderr("bisecting the payload (each trial: 3 s simulated)…")
-    result = max_payload(description, progress=stderr)
+    result = max_payload(description, PlantConfig(**arm_model_overrides(args)), progress=stderr)
     print(json.dumps(result) if args.json else format_report(result))
     return 0
 
 
 def cmd_experiment_tasks(args: argparse.Namespace) -> int:
     from control.description import load_description
+    from hw.sim.config import PlantConfig
     from webapp.experiments.tasks import format_report, run_tasks
 
     description = load_description(args.config)
     if args.runs < 1:
         raise UsageError("--runs must be >= 1")
     stderr(f"pick tasks, {args.runs} runs each, through Zenoh in real time…")
-    result = run_tasks(description, runs=args.runs, seed=args.seed, progress=stderr)
+    plant = PlantConfig(**arm_model_overrides(args))
+    result = run_tasks(description, runs=args.runs, seed=args.seed, progress=stderr, plant=plant)
     print(json.dumps(result) if args.json else format_report(result))
     return 0
 
@@ -123,6 +134,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-locked", action="store_true", help="skip the runs with the prismatic joint locked"
     )
+    add_arm_model_flags(p)
     p.set_defaults(func=cmd_experiment_tracking)
 
     p = experiment_sub.add_parser(
@@ -132,6 +144,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the PAMs at their pressure limit still pull the stage to the top of its stroke.",
     )
     add_common(p, json_output=True)
+    add_arm_model_flags(p)
     p.set_defaults(func=cmd_experiment_payload)
 
     p = experiment_sub.add_parser(
@@ -145,6 +158,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_common(p, json_output=True)
     p.add_argument("--runs", type=int, default=10, metavar="N", help="runs per task (10)")
     p.add_argument("--seed", type=int, default=0, help="start-pose and noise seed (0)")
+    add_arm_model_flags(p)
     p.set_defaults(func=cmd_experiment_tasks)
 
     p = experiment_sub.add_parser(

@@ -8,6 +8,7 @@ from pathlib import Path
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
+    add_arm_model_flags,
     add_common,
     add_realtime_flag,
     add_zenoh_flags,
@@ -50,6 +51,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             zenoh_listen=zenoh.listen,
             zenoh_connect=zenoh.connect,
             bridges=bridges_of(args),
+            plant=args.plant,
+            rod_links=args.rod_links,
             rate_hz=args.rate,
             viewer_rate_hz=check_viewer_rate_hz(args.viewer_rate),
             realtime=not args.no_realtime,
@@ -102,6 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--no-sim", action="store_true", help="start no bridge (the same as --bridges none)"
     )
+    add_arm_model_flags(p)
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
     p.add_argument("--viewer-rate", type=float, default=30.0, metavar="HZ", help="3D view fps (30)")
     add_realtime_flag(p)

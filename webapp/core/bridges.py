@@ -40,14 +40,26 @@ def bridge_commands(settings: ServeSettings, parent_pid: int) -> list[list[str]]
     if settings.config_path is not None:
         common += ["--config", str(settings.config_path)]
     bridge = [sys.executable, "-m", "webapp.cli", "bridge"]
+    plant = ["--plant", settings.plant, "--rod-links", str(settings.rod_links)]
     if settings.bridges == ("emulate",):
         modbus, qtm = free_port(), free_port()
         return [
-            [*bridge, "emulate", *common, "--modbus-port", str(modbus), "--qtm-port", str(qtm)],
+            [
+                *bridge,
+                "emulate",
+                *common,
+                *plant,
+                "--modbus-port",
+                str(modbus),
+                "--qtm-port",
+                str(qtm),
+            ],
             [*bridge, "festo", *common, "--host", "127.0.0.1", "--port", str(modbus)],
             [*bridge, "qualisys", *common, "--host", "127.0.0.1", "--port", str(qtm)],
         ]
-    return [[*bridge, name, *common] for name in settings.bridges]
+    return [
+        [*bridge, name, *common, *(plant if name == "sim" else [])] for name in settings.bridges
+    ]
 
 
 def start_bridges(settings: ServeSettings) -> list[subprocess.Popen[bytes]]:

@@ -70,6 +70,9 @@ class ServeSettings:
     zenoh_connect: tuple[str, ...] = ()
     bridges: tuple[str, ...] = ("sim",)
     """Bridge processes `sopra serve` starts as children (`BRIDGE_SETS`); () for none."""
+    plant: str = "pcc"
+    """The simulated arm of the sim and emulate bridges (`PlantConfig.arm_model`)."""
+    rod_links: int = 10
     rate_hz: float = 200.0
     realtime: bool = True
     """The control thread asks for SCHED_FIFO (see `webapp.core.scheduling`)."""
@@ -94,6 +97,10 @@ class ServeSettings:
             raise ValueError(f"--bridges must be one of {sets}, got {','.join(self.bridges)}")
         check_rate_hz(self.rate_hz)
         validate_robot_id(self.robot)
+        if self.plant not in ("pcc", "rod") or not 1 <= self.rod_links <= 100:
+            raise ValueError(
+                f"--plant pcc|rod and --rod-links 1–100, got {self.plant}, {self.rod_links}"
+            )
         for name in ("api_port", "viser_port"):
             port = getattr(self, name)
             if not 1 <= port <= 65535:

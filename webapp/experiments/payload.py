@@ -19,6 +19,7 @@ from control.description import RobotDescription
 from hw.scene import Scene
 from hw.sim.config import PlantConfig
 from hw.sim.plant import SimPlant
+from webapp.experiments.plant_summary import arm_line
 
 CONTRACTED_M = 0.001
 HOLD_S = 3.0
@@ -81,6 +82,7 @@ def format_report(result: dict[str, Any]) -> str:
         f"Payload (SIMULATION; plant masses ×{p['mass_scale']:.2f}, PAM curves "
         f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa)"
     )
+    out(arm_line(p))
     limit_bar = result["pam_pressure_limit_pa"] / 1e5
     out(
         f"largest payload that still fully contracts the prismatic joint at {limit_bar:.1f} "

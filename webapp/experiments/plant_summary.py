@@ -5,9 +5,20 @@ from __future__ import annotations
 from typing import Any
 
 
+def arm_line(p: dict[str, Any]) -> str:
+    """Which arm model the plant integrates (`PlantConfig.arm_model`)."""
+    if p.get("arm_model", "pcc") == "rod":
+        return (
+            f"arm: rod plant, each segment {p['rod_links']} rigid links on elastic bending "
+            "joints (its curvature under gravity and load is not constant)"
+        )
+    return "arm: pcc plant, the controller's constant-curvature model with the plant's parameters"
+
+
 def plant_lines(p: dict[str, Any]) -> list[str]:
-    """The simulated plant's mismatch and noise, as experiment reports state them."""
+    """The simulated plant's model, mismatch and noise, as experiment reports state them."""
     return [
+        arm_line(p),
         f"plant mismatch: masses ×{p['mass_scale']:.2f}, stiffness ×{p['stiffness_scale']:.2f}, "
         f"damping ×{p['damping_scale']:.2f}, measured chamber matrix "
         f"{'yes' if p['measured_chamber_matrix'] else 'no'}, PAM curves "

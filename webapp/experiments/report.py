@@ -1,7 +1,8 @@
 """`sopra experiment all`: every experiment, one Markdown report beside the paper's numbers.
 
 Runs the workspace analysis (when `webapp.experiments.workspace` is available), tracking
-(lockstep), payload, the pick tasks (through Zenoh, real time) and lateral, writes their PNGs
+(lockstep), payload and the pick tasks (through Zenoh, real time) on both plants (pcc and
+rod), and lateral, writes their PNGs
 into the output directory and `report.md` (plus `results.json`) there. An experiment that
 raises is reported with its error and the others still run. `quick` shrinks every size
 (one tracking shape, one task run, shorter circles, fewer workspace samples) for a smoke run.
@@ -30,6 +31,9 @@ PAPER_WORKSPACE_INCREASE_PCT = 116.0
 PAPER_TASK_SUCCESSES = "10/10"
 WORKSPACE_SAMPLES = 1_000_000
 WORKSPACE_SAMPLES_QUICK = 5000
+ROD_PLANT = PlantConfig(arm_model="rod")
+PLANTS = (("pcc plant", ""), ("rod plant", "_rod"))
+"""Report labels of the two plants and the suffixes of their results' keys."""
 
 
 def _workspace(
@@ -64,24 +68,37 @@ def run_all(
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = runs if runs is not None else (1 if quick else 10)
     steps: list[tuple[str, Callable[[], dict[str, Any]]]] = [
-        ("workspace", lambda: _workspace(description, out_dir, quick, seed, progress)),
-        (
-            "tracking",
-            lambda: run_tracking(
-                description,
-                shapes=["circle"] if quick else None,
-                out_dir=out_dir,
-                progress=progress,
-                config_path=config_path,
+        ("workspace", lambda: _workspace(description, out_dir, quick, seed, progress))
+    ]
+    # Tracking, payload and tasks on both plants: the pcc plant shares the controller's
+    # constant-curvature assumption, the rod plant does not (docs/simulation.md).
+    for suffix, plant in (("", PlantConfig()), ("_rod", ROD_PLANT)):
+        steps += [
+            (
+                f"tracking{suffix}",
+                lambda plant=plant: run_tracking(
+                    description,
+                    shapes=["circle"] if quick else None,
+                    out_dir=out_dir,
+                    progress=progress,
+                    config_path=config_path,
+                    plant=plant,
+                ),
             ),
-        ),
-        (
-            "payload",
-            lambda: max_payload(
-                description, resolution_kg=0.02 if quick else 0.005, progress=progress
+            (
+                f"payload{suffix}",
+                lambda plant=plant: max_payload(
+                    description, plant, resolution_kg=0.02 if quick else 0.005, progress=progress
+                ),
             ),
-        ),
-        ("tasks", lambda: run_tasks(description, runs=runs, seed=seed, progress=progress)),
+            (
+                f"tasks{suffix}",
+                lambda plant=plant: run_tasks(
+                    description, runs=runs, seed=seed, progress=progress, plant=plant
+                ),
+            ),
+        ]
+    steps += [
         (
             "lateral",
             lambda: run_lateral(
@@ -175,73 +192,94 @@ def _section_workspace(r: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def _section_tracking(r: dict[str, Any]) -> list[str]:
+def _section_tracking(results: dict[str, Any]) -> list[str]:
+    r = results.get("tracking", {"error": "not run"})
     lines = [f"## Trajectory tracking ({r.get('mode', '')})", ""]
-    if "error" in r:
-        return [*lines, f"Failed: {r['error']}", ""]
     lines += [
-        "| shape | paper mean (hw) | ours mean | ours max | locked joint: mean | max |",
-        "|---|---|---|---|---|---|",
+        "| shape | plant | paper mean (hw) | ours mean | ours max | locked joint: mean | max |",
+        "|---|---|---|---|---|---|---|",
     ]
-    locked = r.get("without_prismatic", {})
+    failed = []
     for name in ("helix", "circle", "line"):
-        if name not in r:
-            continue
-        e, lk = r[name], locked.get(name, {})
-        lines.append(
-            f"| {name} | {_cm(e['paper_mean_tip_error_m'])} | {_cm(e['mean_tip_error_m'])} | "
-            f"{_cm(e['max_tip_error_m'])} | {_cm(lk.get('mean_tip_error_m', float('nan')))} | "
-            f"{_cm(lk.get('max_tip_error_m', float('nan')))} |"
-        )
+        for label, suffix in PLANTS:
+            r = results.get(f"tracking{suffix}", {"error": "not run"})
+            if "error" in r:
+                failed.append(f"{r['error']} ({label})")
+                continue
+            if name not in r:
+                continue
+            e, lk = r[name], r.get("without_prismatic", {}).get(name, {})
+            lines.append(
+                f"| {name} | {label} | {_cm(e['paper_mean_tip_error_m'])} | "
+                f"{_cm(e['mean_tip_error_m'])} | {_cm(e['max_tip_error_m'])} | "
+                f"{_cm(lk.get('mean_tip_error_m', float('nan')))} | "
+                f"{_cm(lk.get('max_tip_error_m', float('nan')))} |"
+            )
+    lines += [
+        "",
+        "The pcc plant is the controller's own constant-curvature model with scaled "
+        "parameters, so the controller never meets the shape error the paper blames for its "
+        "figures; its errors are optimistic. The rod plant discretizes each segment into "
+        f"{ROD_PLANT.rod_links} rigid links on elastic bending joints: under gravity the "
+        "links near a segment's base, which carry the weight below them, bend less than those "
+        "near its end, so the mocap's segment ends have a residual against the estimator's "
+        "constant-curvature fit and the controller's model is wrong in the way the paper's was.",
+    ]
+    for failure in dict.fromkeys(failed):
+        lines += ["", f"Failed: {failure}"]
     return [*lines, ""]
 
 
-def _section_payload(r: dict[str, Any]) -> list[str]:
-    lines = ["## Payload", ""]
-    if "error" in r:
-        return [*lines, f"Failed: {r['error']}", ""]
-    lines += [
-        "| | paper (hw) | ours |",
-        "|---|---|---|",
-        f"| largest payload, joint still fully contracts | 200 g (SoPrA alone: 75 g) | "
-        f"{r['max_payload_kg'] * 1e3:.0f} g (±{r.get('resolution_kg', 0) * 1e3:.0f} g) |",
-        "",
-        f"Criterion: {r.get('criterion', r.get('note', ''))}.",
-        "",
-    ]
-    return lines
+def _section_payload(results: dict[str, Any]) -> list[str]:
+    lines = ["## Payload", "", "| | plant | paper (hw) | ours |", "|---|---|---|---|"]
+    criterion = ""
+    for label, suffix in PLANTS:
+        r = results.get(f"payload{suffix}", {"error": "not run"})
+        if "error" in r:
+            lines.append(f"| largest payload | {label} | 200 g | failed: {r['error']} |")
+            continue
+        criterion = r.get("criterion", r.get("note", ""))
+        lines.append(
+            f"| largest payload, joint still fully contracts | {label} | 200 g (SoPrA alone: "
+            f"75 g) | {r['max_payload_kg'] * 1e3:.0f} g "
+            f"(±{r.get('resolution_kg', 0) * 1e3:.0f} g) |"
+        )
+    return [*lines, "", f"Criterion: {criterion}.", ""]
 
 
-def _section_tasks(r: dict[str, Any]) -> list[str]:
-    lines = [f"## Pick tasks ({r.get('mode', '')})", ""]
-    if "error" in r:
-        return [*lines, f"Failed: {r['error']}", ""]
+def _section_tasks(results: dict[str, Any]) -> list[str]:
+    first = results.get("tasks", {})
+    lines = [f"## Pick tasks ({first.get('mode', '')})", ""]
     lines += [
-        "| task | paper (hw) | ours, with prismatic | ours, joint locked contracted |",
-        "|---|---|---|---|",
+        "| task | plant | paper (hw) | ours, with prismatic | ours, joint locked contracted |",
+        "|---|---|---|---|---|",
     ]
-    locked = r.get("without_prismatic", {})
     reasons = []
     for name in ("pick_place_table", "pick_from_container"):
-        if name not in r:
-            continue
-        e, lk = r[name], locked.get(name, {})
-        lines.append(
-            f"| {name}: {e.get('task', '')} | {PAPER_TASK_SUCCESSES} | "
-            f"{e['successes']}/{e['runs']} | {lk.get('successes', 0)}/{lk.get('runs', 0)} |"
-        )
-        for label, entry in (("with prismatic", e), ("locked", lk)):
-            for reason, n in entry.get("failure_reasons", {}).items():
-                reasons.append(f"- {name}, {label}, {n}×: {reason}")
+        for label, suffix in PLANTS:
+            r = results.get(f"tasks{suffix}", {"error": "not run"})
+            if "error" in r:
+                reasons.append(f"- failed: {r['error']} ({label})")
+                continue
+            if name not in r:
+                continue
+            e, lk = r[name], r.get("without_prismatic", {}).get(name, {})
+            lines.append(
+                f"| {name}: {e.get('task', '')} | {label} | {PAPER_TASK_SUCCESSES} | "
+                f"{e['successes']}/{e['runs']} | {lk.get('successes', 0)}/{lk.get('runs', 0)} |"
+            )
+            for kind, entry in (("with prismatic", e), ("locked", lk)):
+                for reason, n in entry.get("failure_reasons", {}).items():
+                    reasons.append(f"- {name}, {label}, {kind}, {n}×: {reason}")
     lines += [
         "",
         f"Success judged from the object's pose in the plant (inside the target roll, or within "
-        f"{r.get('place_tolerance_m', 0.02) * 100:.0f} cm of the place point on the table); "
-        f"object start varied by up to {r.get('start_jitter_m', 0) * 1e3:.0f} mm "
-        f"(seed {r.get('seed')}). The paper reports no runs without the joint.",
+        f"{first.get('place_tolerance_m', 0.02) * 100:.0f} cm of the place point on the "
+        f"table); object start varied by up to {first.get('start_jitter_m', 0) * 1e3:.0f} mm "
+        f"(seed {first.get('seed')}). The paper reports no runs without the joint.",
     ]
     if reasons:
-        lines += ["", "Failures:", *reasons]
+        lines += ["", "Failures:", *dict.fromkeys(reasons)]
     return [*lines, ""]
 
 
@@ -290,14 +328,16 @@ def render_markdown(results: dict[str, Any], out_dir: Path) -> str:
         "",
         *[f"- {line}" for line in plant_lines(p)],
         f"- mocap drop rate {p['mocap_drop_rate']:g}; plant step {p['dt_s'] * 1e3:g} ms",
+        f"- tracking, payload and tasks run on both plants: the pcc plant above, and the "
+        f"same mismatch and noise on the rod plant ({ROD_PLANT.rod_links} links per segment)",
         "",
     ]
     if results.get("quick"):
         lines += ["**Quick run**: reduced sizes (smoke test), not the full experiment.", ""]
     lines += _section_workspace(results.get("workspace", {"missing": "not run"}))
-    lines += _section_tracking(results.get("tracking", {"error": "not run"}))
-    lines += _section_payload(results.get("payload", {"error": "not run"}))
-    lines += _section_tasks(results.get("tasks", {"error": "not run"}))
+    lines += _section_tracking(results)
+    lines += _section_payload(results)
+    lines += _section_tasks(results)
     lines += _section_lateral(results.get("lateral", {"error": "not run"}))
     pngs = sorted(out_dir.glob("*.png"))
     if pngs:

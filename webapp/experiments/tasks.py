@@ -234,11 +234,13 @@ def run_tasks(
     seed: int = 0,
     names: list[str] | None = None,
     progress: Progress = lambda _m: None,
+    plant: PlantConfig | None = None,
 ) -> dict[str, Any]:
-    """Both tasks `runs` times with and without the prismatic joint; the command's JSON."""
+    """Both tasks `runs` times with and without the prismatic joint against `plant` (default
+    mismatch and noise, PCC arm); the command's JSON."""
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
-    plant = PlantConfig()
+    plant = plant or PlantConfig()
     names = names or list(paper_tasks())
     result = asyncio.run(_run_async(description, runs, seed, plant, names, progress))
     result.update(

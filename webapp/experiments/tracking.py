@@ -41,6 +41,7 @@ from webapp.core.control_loop import ControlLoop
 from webapp.core.runtime import ServeSettings
 from webapp.core.scheduling import spawning_at
 from webapp.experiments.lockstep import Lockstep, Log
+from webapp.experiments.plant_summary import plant_lines
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]
@@ -97,6 +98,7 @@ async def _run_live_async(
     progress: Progress,
     config_path: str | None,
     bridges: tuple[str, ...],
+    plant: PlantConfig,
 ) -> dict[str, tuple[Trajectory, Log]]:
     """Each shape in real time through the served loop and the bridge processes `bridges`
     (as `sopra serve --bridges` starts them); the tip from mocap, in the mount frame."""
@@ -120,6 +122,8 @@ async def _run_live_async(
         zenoh_listen=(endpoint,),
         robot=keys.robot,
         bridges=bridges,
+        plant=plant.arm_model,
+        rod_links=plant.rod_links,
         config_path=Path(config_path) if config_path else None,
     )
     children = [
@@ -185,18 +189,19 @@ def run_tracking(
     out_dir: Path | None = None,
     progress: Progress = lambda _m: None,
     config_path: str | None = None,
+    plant: PlantConfig | None = None,
 ) -> dict[str, Any]:
-    """All shapes with the prismatic joint and (`locked`) without it, along `path` (`PATHS`);
-    the JSON document of the command."""
+    """All shapes with the prismatic joint and (`locked`) without it, along `path` (`PATHS`),
+    against `plant` (default mismatch and noise, PCC arm); the JSON document of the command."""
     if path not in PATHS:
         raise ValueError(f"path must be one of {', '.join(PATHS)}, got {path!r}")
     shapes = shapes or list(PAPER_SHAPES)
-    plant = PlantConfig()
+    plant = plant or PlantConfig()
     result: dict[str, Any] = {
         "simulation": True,
         "path": path,
         "mode": PATHS[path],
-        "plant_model": "pcc",
+        "plant_model": plant.arm_model,
         "plant": dataclasses.asdict(plant),
         "without_prismatic": {},
     }
@@ -205,7 +210,9 @@ def run_tracking(
         if path != "lockstep":
             bridges = ("sim",) if path == "zenoh" else ("emulate",)
             runs = asyncio.run(
-                _run_live_async(description, shapes, prismatic, progress, config_path, bridges)
+                _run_live_async(
+                    description, shapes, prismatic, progress, config_path, bridges, plant
+                )
             )
         else:
             runs = run_lockstep(description, shapes, prismatic, plant, progress)
@@ -218,10 +225,12 @@ def run_tracking(
             if out_dir is not None:
                 from webapp.experiments.plots import plot_tracking
 
-                suffix = "" if prismatic else "_locked"
-                path = out_dir / f"tracking_{name}{suffix}.png"
-                plot_tracking(traj, log, path, locked=not prismatic)
-                entry["plot"] = str(path)
+                suffix = ("" if prismatic else "_locked") + (
+                    "_rod" if plant.arm_model == "rod" else ""
+                )
+                png = out_dir / f"tracking_{name}{suffix}.png"
+                plot_tracking(traj, log, png, locked=not prismatic)
+                entry["plot"] = str(png)
     return result
 
 
@@ -230,13 +239,7 @@ def format_report(result: dict[str, Any]) -> str:
     p = result["plant"]
     lines = [
         f"Tracking (SIMULATION, {result['mode']})",
-        f"plant mismatch: masses ×{p['mass_scale']:.2f}, stiffness ×{p['stiffness_scale']:.2f}, "
-        f"damping ×{p['damping_scale']:.2f}, measured chamber matrix "
-        f"{'yes' if p['measured_chamber_matrix'] else 'no'}, PAM curves "
-        f"{p['pam_curve_shift_pa'] / 1e3:+.1f} kPa",
-        f"mocap noise: {p['mocap_position_noise_m'] * 1e3:.1f} mm, "
-        f"{p['mocap_rotation_noise_rad'] * 1e3:.1f} mrad; latency {p['mocap_latency_s'] * 1e3:.0f} "
-        f"ms; valves τ {p['valve_time_constant_s'] * 1e3:.0f} ms",
+        *plant_lines(p),
         "",
         f"{'shape':8} {'mean':>8} {'max':>8} {'paper (hw)':>11} {'locked mean':>12} "
         f"{'locked max':>11}",

@@ -115,8 +115,8 @@ def test_exact_plant_matches_model_near_straight(
 def energy_error(description: RobotDescription, dt_s: float) -> tuple[float, float]:
     """Max |E(t) − E(0)| and the kinetic energy's swing over 0.5 s of the conservative plant."""
     plant = SimPlant(description, PlantConfig.exact(dt_s=dt_s), free_scene())
-    plant.robot.K[:] = 0.0
-    plant.robot.D[:] = 0.0
+    plant.K[:] = 0.0
+    plant.D[:] = 0.0
     plant.A[0, -1] = 0.0  # the PAMs' elastic force e is A[0, -1]·p₀: gone with the column
     stroke = description.prismatic.stroke_m
     plant.q = np.array([stroke, 0.4, -0.2, -0.3, 0.5])

@@ -53,18 +53,24 @@ def test_all_quick_writes_the_report(tmp_path: Path) -> None:
     assert result["errors"] == {}
     for key in ("tracking", "payload", "tasks", "lateral"):
         assert key in result
-    tasks = result["tasks"]
-    for name in ("pick_place_table", "pick_from_container"):
-        assert tasks[name]["runs"] == 1
-        assert tasks["without_prismatic"][name]["successes"] == 0
+        assert f"{key}_rod" in result or key == "lateral"
+    assert result["tracking_rod"]["plant"]["arm_model"] == "rod"
+    for tasks in (result["tasks"], result["tasks_rod"]):
+        for name in ("pick_place_table", "pick_from_container"):
+            assert tasks[name]["runs"] == 1
+            assert tasks["without_prismatic"][name]["successes"] == 0
     text = (out / "report.md").read_text()
     assert "SIMULATION" in text
     assert "plant mismatch: masses ×1.10" in text
     assert "| 10/10 |" in text
     assert "200 g (SoPrA alone: 75 g)" in text
-    assert "| circle | 2.50 cm |" in text
+    assert "| circle | pcc plant | 2.50 cm |" in text
+    assert "| circle | rod plant | 2.50 cm |" in text
+    assert "| pick_place_table: " in text and "| rod plant | 10/10 |" in text
+    assert "rod plant" in text and "constant-curvature fit" in text
     assert (out / "lateral.png").is_file()
     assert (out / "tracking_circle.png").is_file()
+    assert (out / "tracking_circle_rod.png").is_file()
     for line in text.splitlines():
         if line.startswith("!["):
             assert (out / line.split("(")[1].rstrip(")")).is_file()
