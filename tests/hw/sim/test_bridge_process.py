@@ -195,8 +195,12 @@ def test_frames_and_valve_state_arrive_at_their_rates(
 # --- actuation through the wire ---------------------------------------------------------------
 
 
-def test_pressure_steps_move_the_reported_arm(endpoint: str, spawn_bridge: SpawnBridge) -> None:
-    """PAM step lifts the stage, a chamber step moves the tip away from it, the piston lowers."""
+@pytest.mark.parametrize("plant", ["pcc", "rod"])
+def test_pressure_steps_move_the_reported_arm(
+    endpoint: str, spawn_bridge: SpawnBridge, plant: str
+) -> None:
+    """PAM step lifts the stage, a chamber step moves the tip away from it, the piston lowers;
+    on either arm model (`--plant`)."""
 
     async def settle(seconds: float) -> int:
         """Wait `seconds`, then 0.1 s more; return the time the averaging window opened."""
@@ -236,8 +240,10 @@ def test_pressure_steps_move_the_reported_arm(endpoint: str, spawn_bridge: Spawn
             assert stage_down < stage_up - 0.03
             # Valve state echoes the newest command applied (sent every 10 ms).
             assert rec.states[-1][0].seq >= len(sent) - 5
+            said = {"pcc": "; pcc plant ", "rod": "; rod (10 links/segment) plant "}[plant]
+            assert said in proc.stderr()
 
-    run_with_bridge(endpoint, spawn_bridge, test)
+    run_with_bridge(endpoint, spawn_bridge, test, "--plant", plant)
 
 
 # --- watchdog ---------------------------------------------------------------------------------

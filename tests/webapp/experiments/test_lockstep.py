@@ -15,10 +15,11 @@ import pytest
 from control.controller import Reference
 from control.description import RobotDescription, load_description
 from control.reach import solve_reach
-from control.trajectories import PointToPoint, VerticalLine
+from control.trajectories import PAPER_MEAN_ERROR_M, PointToPoint, VerticalLine
 from hw.scene import Scene
 from hw.sim.config import PlantConfig
 from webapp.experiments.lockstep import Lockstep
+from webapp.experiments.tracking import run_lockstep
 
 PLANTS = {"mismatch": PlantConfig(), "exact": PlantConfig.exact()}
 STATIC_TARGET = np.array([0.03, 0.01, -0.31])
@@ -210,3 +211,23 @@ def test_lockstep_is_deterministic(description: RobotDescription) -> None:
     a, b, c = run(3), run(3), run(4)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("shape", ["helix", "circle", "line"])
+def test_the_rod_plant_is_tracked_within_the_papers_hardware_errors(
+    description: RobotDescription, shape: str
+) -> None:
+    """On the rod plant (default mismatch and noise; its shape under gravity is not an arc,
+    so the controller's model is wrong as on hardware) each of the paper's trajectories is
+    tracked with a mean tip error at or below the paper's hardware figure, and the error is
+    larger than on the PCC plant (the model's own shape: optimistic)."""
+    errors = {}
+    for model in ("pcc", "rod"):
+        runs = run_lockstep(description, [shape], True, PlantConfig(arm_model=model), print)
+        errors[model] = float(runs[shape][1].errors_m().mean())
+    print(
+        f"{shape}: mean tip error pcc plant {errors['pcc'] * 100:.2f} cm, rod plant "
+        f"{errors['rod'] * 100:.2f} cm, paper (hardware) {PAPER_MEAN_ERROR_M[shape] * 100:.1f} cm"
+    )
+    assert errors["rod"] <= PAPER_MEAN_ERROR_M[shape]
+    assert errors["rod"] > errors["pcc"]
