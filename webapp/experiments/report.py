@@ -14,7 +14,7 @@ import dataclasses
 import json
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -192,6 +192,20 @@ def _section_workspace(r: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _per_plant(
+    results: dict[str, Any], experiment: str, names: tuple[str, ...], failed: list[str]
+) -> Iterator[tuple[str, str, dict[str, Any], dict[str, Any]]]:
+    """(name, plant label, its result, its locked-joint result) for each name on each plant
+    that ran `experiment`; a plant's failure goes to `failed` instead."""
+    for name in names:
+        for label, suffix in PLANTS:
+            r = results.get(f"{experiment}{suffix}", {"error": "not run"})
+            if "error" in r:
+                failed.append(f"{r['error']} ({label})")
+            elif name in r:
+                yield name, label, r[name], r.get("without_prismatic", {}).get(name, {})
+
+
 def _section_tracking(results: dict[str, Any]) -> list[str]:
     r = results.get("tracking", {"error": "not run"})
     lines = [f"## Trajectory tracking ({r.get('mode', '')})", ""]
@@ -199,22 +213,14 @@ def _section_tracking(results: dict[str, Any]) -> list[str]:
         "| shape | plant | paper mean (hw) | ours mean | ours max | locked joint: mean | max |",
         "|---|---|---|---|---|---|---|",
     ]
-    failed = []
-    for name in ("helix", "circle", "line"):
-        for label, suffix in PLANTS:
-            r = results.get(f"tracking{suffix}", {"error": "not run"})
-            if "error" in r:
-                failed.append(f"{r['error']} ({label})")
-                continue
-            if name not in r:
-                continue
-            e, lk = r[name], r.get("without_prismatic", {}).get(name, {})
-            lines.append(
-                f"| {name} | {label} | {_cm(e['paper_mean_tip_error_m'])} | "
-                f"{_cm(e['mean_tip_error_m'])} | {_cm(e['max_tip_error_m'])} | "
-                f"{_cm(lk.get('mean_tip_error_m', float('nan')))} | "
-                f"{_cm(lk.get('max_tip_error_m', float('nan')))} |"
-            )
+    failed: list[str] = []
+    for name, label, e, lk in _per_plant(results, "tracking", ("helix", "circle", "line"), failed):
+        lines.append(
+            f"| {name} | {label} | {_cm(e['paper_mean_tip_error_m'])} | "
+            f"{_cm(e['mean_tip_error_m'])} | {_cm(e['max_tip_error_m'])} | "
+            f"{_cm(lk.get('mean_tip_error_m', float('nan')))} | "
+            f"{_cm(lk.get('max_tip_error_m', float('nan')))} |"
+        )
     lines += [
         "",
         "The pcc plant is the controller's own constant-curvature model with scaled "
@@ -254,23 +260,18 @@ def _section_tasks(results: dict[str, Any]) -> list[str]:
         "| task | plant | paper (hw) | ours, with prismatic | ours, joint locked contracted |",
         "|---|---|---|---|---|",
     ]
+    failed: list[str] = []
     reasons = []
-    for name in ("pick_place_table", "pick_from_container"):
-        for label, suffix in PLANTS:
-            r = results.get(f"tasks{suffix}", {"error": "not run"})
-            if "error" in r:
-                reasons.append(f"- failed: {r['error']} ({label})")
-                continue
-            if name not in r:
-                continue
-            e, lk = r[name], r.get("without_prismatic", {}).get(name, {})
-            lines.append(
-                f"| {name}: {e.get('task', '')} | {label} | {PAPER_TASK_SUCCESSES} | "
-                f"{e['successes']}/{e['runs']} | {lk.get('successes', 0)}/{lk.get('runs', 0)} |"
-            )
-            for kind, entry in (("with prismatic", e), ("locked", lk)):
-                for reason, n in entry.get("failure_reasons", {}).items():
-                    reasons.append(f"- {name}, {label}, {kind}, {n}×: {reason}")
+    names = ("pick_place_table", "pick_from_container")
+    for name, label, e, lk in _per_plant(results, "tasks", names, failed):
+        lines.append(
+            f"| {name}: {e.get('task', '')} | {label} | {PAPER_TASK_SUCCESSES} | "
+            f"{e['successes']}/{e['runs']} | {lk.get('successes', 0)}/{lk.get('runs', 0)} |"
+        )
+        for kind, entry in (("with prismatic", e), ("locked", lk)):
+            for reason, n in entry.get("failure_reasons", {}).items():
+                reasons.append(f"- {name}, {label}, {kind}, {n}×: {reason}")
+    reasons += [f"- failed: {failure}" for failure in failed]
     lines += [
         "",
         f"Success judged from the object's pose in the plant (inside the target roll, or within "
