@@ -79,8 +79,9 @@ class Gains:
     """Position error is saturated at this length (paper: gains saturate) [m]."""
     max_accel_m_s2: float = 6.0
     """Bound on |ẍ_ref| [m/s²]."""
-    null_kp: float = 300
-    """Nullspace pull toward the posture [1/s²]."""
+    null_kp: float = 800
+    """Nullspace pull toward the posture [1/s²] (why 800: docs/architecture.md,
+    "Controller")."""
     null_kd: float = 30
     """Nullspace damping, the paper's τ_null = −k_d q̇ [1/s]."""
     damping_m: float = 0.03
