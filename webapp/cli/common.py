@@ -179,6 +179,17 @@ def arm_model_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return {"arm_model": args.plant, "rod_links": args.rod_links}
 
 
+def default_plant(args: argparse.Namespace) -> PlantConfig:
+    """The default plant (mismatch and noise) with `add_arm_model_flags`' arm (UsageError
+    when wrong)."""
+    from hw.sim.config import PlantConfig
+
+    try:
+        return PlantConfig(**arm_model_overrides(args))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def plant_label(config: PlantConfig) -> str:
     """What the simulated plant is, in a few words, for start-up lines and reports."""
     model = f"rod ({config.rod_links} links/segment)" if config.arm_model == "rod" else "pcc"

@@ -10,14 +10,13 @@ from webapp.cli.common import (
     UsageError,
     add_arm_model_flags,
     add_common,
-    arm_model_overrides,
+    default_plant,
     stderr,
 )
 
 
 def cmd_experiment_tracking(args: argparse.Namespace) -> int:
     from control.description import load_description
-    from hw.sim.config import PlantConfig
     from webapp.experiments.tracking import format_report, run_tracking
 
     description = load_description(args.config)
@@ -33,7 +32,7 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
         progress=stderr,
         config_path=str(args.config) if args.config else None,
         locked=not args.no_locked,
-        plant=PlantConfig(**arm_model_overrides(args)),
+        plant=default_plant(args),
     )
     print(json.dumps(result) if args.json else format_report(result))
     return 0
@@ -41,26 +40,24 @@ def cmd_experiment_tracking(args: argparse.Namespace) -> int:
 
 def cmd_experiment_payload(args: argparse.Namespace) -> int:
     from control.description import load_description
-    from hw.sim.config import PlantConfig
     from webapp.experiments.payload import format_report, max_payload
 
     description = load_description(args.config)
     stderr("bisecting the payload (each trial: 3 s simulated)…")
-    result = max_payload(description, PlantConfig(**arm_model_overrides(args)), progress=stderr)
+    result = max_payload(description, default_plant(args), progress=stderr)
     print(json.dumps(result) if args.json else format_report(result))
     return 0
 
 
 def cmd_experiment_tasks(args: argparse.Namespace) -> int:
     from control.description import load_description
-    from hw.sim.config import PlantConfig
     from webapp.experiments.tasks import format_report, run_tasks
 
     description = load_description(args.config)
     if args.runs < 1:
         raise UsageError("--runs must be >= 1")
     stderr(f"pick tasks, {args.runs} runs each, through Zenoh in real time…")
-    plant = PlantConfig(**arm_model_overrides(args))
+    plant = default_plant(args)
     result = run_tasks(description, runs=args.runs, seed=args.seed, progress=stderr, plant=plant)
     print(json.dumps(result) if args.json else format_report(result))
     return 0

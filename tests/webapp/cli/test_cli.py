@@ -104,6 +104,8 @@ def test_help_of_every_command(command: str) -> None:
         ["bridge", "sim", "--mocap-rate", "0"],
         ["monitor", "--zenoh-connect", "tcp/127.0.0.1"],
         ["monitor", "--robot", "a/b"],
+        ["experiment", "tracking", "--plant", "rod", "--rod-links", "0"],
+        ["serve", "--plant", "rod", "--rod-links", "101"],
     ],
 )
 def test_bad_flag_values_exit_2(args: list[str]) -> None:
@@ -131,6 +133,11 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
     lo, hi = doc["plant_realtime_factor_range"]
     assert 0 < lo <= doc["plant_realtime_factor"] <= hi
+    lo, hi = doc["rod_plant_realtime_factor_range"]
+    assert 0 < lo <= doc["rod_plant_realtime_factor"] <= hi
+    assert doc["rod_to_pcc_realtime_ratio"] == pytest.approx(
+        doc["rod_plant_realtime_factor"] / doc["plant_realtime_factor"]
+    )
     for key, rate_hz in (("loop", 500.0), ("loop_1khz", 1000.0)):
         loop, bare = doc[key], doc[key]["bare_ticks"]
         assert loop["rate_hz"] == rate_hz and loop["scheduling"] == bare["scheduling"]
