@@ -270,3 +270,53 @@ class LiveServer(ServerThread):
     async def _after(self) -> None:
         if self.bridge is not None:
             await asyncio.get_running_loop().run_in_executor(None, self.bridge.stop)
+
+
+class ServeProcess:
+    """`sopra serve` as a user starts it (its simulated plant beside it) on free ports, its
+    output in a file; `stop()` ends it whatever state it is in."""
+
+    def __init__(self, data_dir: Path, robot: str, log_path: Path, *args: str) -> None:
+        self.api_port, self.viser_port, zenoh_port = free_port(), free_port(), free_port()
+        self.api = f"http://127.0.0.1:{self.api_port}"
+        self.log_path = log_path
+        with log_path.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [
+                    *[sys.executable, "-m", "webapp.cli", "serve", "--robot", robot],
+                    *["--api-port", str(self.api_port), "--viser-port", str(self.viser_port)],
+                    *["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"],
+                    *["--data-dir", str(data_dir), *args],
+                ],
+                cwd=REPO,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def wait_live(self, timeout_s: float = 120.0) -> None:
+        """Until the API answers with a live arm (mocap flowing, holding or running)."""
+        import httpx
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"sopra serve exited:\n{self.output()[-3000:]}")
+            with contextlib.suppress(httpx.HTTPError):
+                health = httpx.get(f"{self.api}/api/health", timeout=2).json()
+                if health.get("mocap_alive") and health.get("mode") in ("holding", "running"):
+                    return
+            if time.monotonic() > deadline:
+                raise AssertionError(f"sopra serve had no live arm in {timeout_s} s")
+            time.sleep(0.3)
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()

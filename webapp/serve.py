@@ -25,6 +25,7 @@ from control.description import RobotDescription
 from hw.session import SessionError
 from webapp.core.access import is_loopback
 from webapp.core.bridges import describe_bridges, start_bridges, stop_children
+from webapp.core.recording_recovery import Recovery, recover_directory
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import TaskRunner
 from webapp.core.task_store import TaskStore
@@ -53,6 +54,25 @@ def check_port_free(host: str, port: int, flag: str) -> None:
                 f"cannot bind {host}:{port} ({exc.strerror}); is another sopra serve running? "
                 f"Choose another port with {flag}."
             ) from None
+
+
+def recover_recordings(settings: ServeSettings) -> list[tuple[str, str]]:
+    """Make the recordings a crash left unfinished in `<data-dir>/recordings/` whole again
+    (webapp/core/recording_recovery.py); (kind, line) for the event log of each."""
+    notes = []
+    for done in recover_directory(settings.data_dir / "recordings"):
+        if isinstance(done, Recovery):
+            notes.append(
+                (
+                    "recording",
+                    f"recovered unfinished recording {done.path.name}: {done.messages} "
+                    f"messages, indexed ({done.seconds:.2f} s)",
+                )
+            )
+        else:
+            path, why = done
+            notes.append(("recording", f"could not recover {path.name}: {why}"))
+    return notes
 
 
 def open_data_dir(settings: ServeSettings, runtime: Runtime) -> TaskStore:
@@ -91,6 +111,7 @@ async def serve(
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     runtime = Runtime(settings, description)
+    recovered = recover_recordings(settings)  # before the recorder opens its new file
     store = open_data_dir(settings, runtime)
     runner = TaskRunner(runtime, store)
     runtime.tasks = runner
@@ -113,6 +134,8 @@ async def serve(
                 f"Zenoh: {exc}. Is another sopra serve running? Choose another endpoint with "
                 "--zenoh-listen."
             ) from None
+        for kind, line in recovered:
+            runtime.event(kind, line)
         runner_task = asyncio.create_task(runner.run(), name="task-runner")
         children = start_bridges(settings)
         server = _Server(
@@ -131,6 +154,8 @@ async def serve(
         say(f"  API       http://{host}:{settings.api_port}/   (docs: /docs)")
         say(f"  Zenoh     listening on {', '.join(settings.zenoh_listen) or 'nothing'}")
         say(f"  Data      {settings.data_dir}/ (recordings/*.mcap, tasks.sqlite3)")
+        for _kind, line in recovered:
+            say(f"            {line}")
         token = "operator token required for commands" if settings.token else "no token (loopback)"
         say(f"  Access    {token}; one commanding client at a time (GET /api/lease)")
         say("  Ctrl-C stops everything.")

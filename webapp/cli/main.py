@@ -15,6 +15,7 @@ from webapp.cli import (
     bridge_cmd,
     experiment_cmd,
     monitor_cmd,
+    recording_cmd,
     serve_cmd,
     urdf_cmd,
     workspace_cmd,
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         bridge_cmd,
         monitor_cmd,
         experiment_cmd,
+        recording_cmd,
     ):
         command.register(sub)
     return parser

@@ -40,6 +40,8 @@ def test_the_command_tree_is_the_documented_one() -> None:
     for path in [("serve",), ("bridge", "sim"), ("monitor",), ("workspace",), ("bench",)]:
         assert path in COMMANDS
     assert ("experiment", "tracking") in COMMANDS
+    for action in ("list", "info", "recover"):
+        assert ("recording", action) in COMMANDS
 
 
 @pytest.mark.parametrize("path", COMMANDS, ids=[" ".join(p) for p in COMMANDS])
