@@ -83,6 +83,24 @@ class Keys:
         return f"{self.prefix}/sim/fault"
 
     @property
+    def info(self) -> str:
+        """Queryable of the server: how to reach its page and API (JSON)."""
+        return f"{self.prefix}/info"
+
+    @property
     def alive_all(self) -> str:
         """Every liveliness token of this robot (for monitors)."""
         return f"{self.prefix}/alive/*"
+
+
+ALL_SERVERS_ALIVE: Final = f"{NAMESPACE}/*/alive/server"
+"""Liveliness tokens of every robot's server."""
+ALL_ALIVE: Final = f"{NAMESPACE}/*/alive/*"
+"""Every liveliness token of every robot (servers and bridges)."""
+ALL_INFO: Final = f"{NAMESPACE}/*/info"
+
+
+def robot_of_key(key: str) -> str | None:
+    """The robot id of a key `sopra/<robot>/…`, None for a key outside the namespace."""
+    parts = key.split("/")
+    return parts[1] if len(parts) >= 3 and parts[0] == NAMESPACE and parts[1] else None

@@ -6,6 +6,7 @@ loop thread. They never block and never call Zenoh.
 """
 
 import asyncio
+import json
 import logging
 import threading
 import time
@@ -15,7 +16,7 @@ from typing import Any, NamedTuple, Self, TypeVar
 import zenoh
 
 from hw.frames import in_mount_frame
-from hw.keys import Keys
+from hw.keys import ALL_INFO, ALL_SERVERS_ALIVE, Keys, robot_of_key
 from hw.messages import (
     MalformedLog,
     MessageError,
@@ -242,6 +243,36 @@ class Link(_Endpoint):
         self._publisher(k.telemetry_state, zenoh.Priority.DATA, express=False)
         self._publisher(k.telemetry_events, zenoh.Priority.DATA_HIGH, express=False)
         self._token(k.alive_server)
+
+    def serve_info(self, info: dict[str, Any]) -> None:
+        """Answer queries on `sopra/<robot>/info` with `info` as JSON: how to reach this
+        server's page and API, for the landing pages of the others (`robots`)."""
+        payload = json.dumps(info).encode()
+        key = self.keys.info
+        queryable = self._require_session().declare_queryable(
+            key, lambda query: query.reply(key, payload)
+        )
+        self._entities.append(queryable)
+
+    def robots(self, timeout_s: float = 0.5) -> dict[str, dict[str, Any]]:
+        """Every robot whose server is alive on the network → its `serve_info` ({} when it
+        did not answer within `timeout_s`). Blocks up to twice `timeout_s`: call it off the
+        loop thread."""
+        session = self._require_session()
+        robots: dict[str, dict[str, Any]] = {}
+        for reply in session.liveliness().get(ALL_SERVERS_ALIVE, timeout=timeout_s):
+            if reply.ok is not None and (robot := robot_of_key(str(reply.ok.key_expr))):
+                robots[robot] = {}
+        for reply in session.get(ALL_INFO, timeout=timeout_s):
+            if reply.ok is None or (robot := robot_of_key(str(reply.ok.key_expr))) is None:
+                continue
+            try:
+                info = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if robot in robots and isinstance(info, dict):
+                robots[robot] = info
+        return dict(sorted(robots.items()))
 
     def _call(self, fn: Callable[..., None], *args: Any) -> None:
         self._loop.call_soon_threadsafe(fn, *args)

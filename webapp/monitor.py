@@ -2,7 +2,8 @@
 
 Subscribes to the server's telemetry and events and to the bridges' mocap frames and valve
 state (reachable directly when the bridges listen, which `sopra bridge sim` does by
-default, or through a `zenohd` router). Callbacks run on Zenoh threads and only update a
+default, or through a router: `sopra router`). Without a robot id it finds every robot by
+its liveliness tokens and shows each. Callbacks run on Zenoh threads and only update a
 lock-protected snapshot; the display thread reads it.
 """
 
@@ -16,7 +17,7 @@ from typing import Any
 
 import zenoh
 
-from hw.keys import Keys
+from hw.keys import ALL_ALIVE, Keys, robot_of_key
 from hw.messages import (
     MalformedLog,
     MessageError,
@@ -54,7 +55,8 @@ class Stream:
 
 
 class Monitor:
-    """Newest messages and rates of the four streams of one robot."""
+    """Newest messages and rates of the four streams of one robot; `start()` opens its own
+    session, `start(session)` subscribes on a shared one (left open by `close()`)."""
 
     def __init__(self, settings: ZenohSettings, keys: Keys, n_channels: int) -> None:
         self.settings = settings
@@ -68,10 +70,12 @@ class Monitor:
         self.valves: ValveState | None = None
         self.streams = {name: Stream() for name in ("telemetry", "events", "mocap", "valves")}
         self._session: zenoh.Session | None = None
+        self._own_session = False
         self._subs: list[Any] = []
 
-    def start(self) -> None:
-        self._session = open_session(self.settings)
+    def start(self, session: zenoh.Session | None = None) -> None:
+        self._own_session = session is None
+        self._session = open_session(self.settings) if session is None else session
         k, n = self.keys, self.n_channels
         self._subscribe(k.telemetry_state, "telemetry", lambda b: decode_telemetry_state(b, n))
         self._subscribe(k.telemetry_events, "events", decode_telemetry_event)
@@ -100,9 +104,9 @@ class Monitor:
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
-        if self._session is not None:
+        if self._session is not None and self._own_session:
             self._session.close()
-            self._session = None
+        self._session = None
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-ready view: rates, ages and the newest content of every stream."""
@@ -137,6 +141,96 @@ class Monitor:
                 )
             out["malformed"] = self.malformed.total
         return out
+
+
+class RobotsMonitor:
+    """Every robot with a live server or bridge on the network (liveliness tokens under
+    `sopra/*/alive/`), each watched by a `Monitor` on one shared session; `robot` set:
+    only that one, live or not."""
+
+    def __init__(self, settings: ZenohSettings, n_channels: int, robot: str | None = None):
+        self.settings = settings
+        self.n_channels = n_channels
+        self.robot = robot
+        self.lock = threading.Lock()
+        self.monitors: dict[str, Monitor] = {}
+        self.live: dict[str, set[str]] = {}
+        """Robot → the liveliness tokens present (server, valves, mocap)."""
+        self._session: zenoh.Session | None = None
+        self._watch: Any = None
+
+    def start(self) -> None:
+        self._session = open_session(self.settings)
+        if self.robot is not None:
+            self._add(self.robot)
+        pattern = Keys(self.robot).alive_all if self.robot is not None else ALL_ALIVE
+        self._watch = self._session.liveliness().declare_subscriber(
+            pattern, self._on_token, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        robot = robot_of_key(key)
+        if robot is None:
+            return
+        with self.lock:
+            tokens = self.live.setdefault(robot, set())
+            if sample.kind == zenoh.SampleKind.PUT:
+                tokens.add(key.rsplit("/", 1)[1])
+            else:
+                tokens.discard(key.rsplit("/", 1)[1])
+        self._add(robot)
+
+    def _add(self, robot: str) -> None:
+        with self.lock:
+            if robot in self.monitors or self._session is None:
+                return
+            try:
+                monitor = Monitor(self.settings, Keys(robot), self.n_channels)
+            except ValueError:  # not a robot id this project would use
+                return
+            self.monitors[robot] = monitor
+        monitor.start(self._session)
+
+    def snapshot(self) -> dict[str, Any]:
+        """`{"robots": {id: {"alive": [...], **Monitor.snapshot()}}}`, ids sorted."""
+        with self.lock:
+            monitors = dict(self.monitors)
+            live = {robot: sorted(tokens) for robot, tokens in self.live.items()}
+        return {
+            "t_ns": time.time_ns(),
+            "robots": {
+                robot: {"alive": live.get(robot, []), **monitors[robot].snapshot()}
+                for robot in sorted(monitors)
+            },
+        }
+
+    def close(self) -> None:
+        if self._watch is not None:
+            self._watch.undeclare()
+            self._watch = None
+        with self.lock:
+            monitors, self.monitors = list(self.monitors.values()), {}
+        for monitor in monitors:
+            monitor.close()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+
+def render_robots(snapshot: dict[str, Any], channel_names: list[str]) -> Any:
+    """A rich renderable of a `RobotsMonitor` snapshot: one block per robot."""
+    from rich.console import Group
+    from rich.text import Text
+
+    robots = snapshot["robots"]
+    if not robots:
+        return Text("no robot on the network yet (no sopra/*/alive/* token)")
+    blocks: list[Any] = [Text(f"robots: {', '.join(robots)}")]
+    for robot, snap in robots.items():
+        blocks.append(Text(f"{robot}: alive {', '.join(snap['alive']) or 'nothing'}"))
+        blocks.append(render(snap, robot, channel_names))
+    return Group(*blocks)
 
 
 def render(snapshot: dict[str, Any], robot: str, channel_names: list[str]) -> Any:

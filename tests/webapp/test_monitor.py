@@ -26,7 +26,7 @@ def _free_port() -> int:
 
 
 def test_monitor_reports_rates_of_bridge_and_server() -> None:
-    """With a bridge and a telemetry publisher up, the monitor's JSON snapshot shows all three
+    """With a bridge and a telemetry publisher up, the monitor's JSON lines show all three
     streams at their rates (the bridge reached directly by gossip, not forwarded)."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
 
@@ -85,7 +85,11 @@ def test_monitor_reports_rates_of_bridge_and_server() -> None:
                     break
             out, err = await asyncio.wait_for(monitor.communicate(), 10)
             assert monitor.returncode == 0, err.decode()
-            return json.loads(out)
+            lines = out.decode().strip().splitlines()
+            assert len(lines) >= 2  # one line per second, the last at --seconds
+            doc = json.loads(lines[-1])
+            assert list(doc["robots"]) == [ROBOT]
+            return doc["robots"][ROBOT]
         finally:
             bridge.terminate()
             bridge.wait(5)

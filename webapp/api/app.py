@@ -25,6 +25,7 @@ from webapp.api import (
     health,
     lease,
     prismatic,
+    robots,
     safety,
     scene,
     state,
@@ -55,6 +56,7 @@ ROUTERS = (
     tasks,
     safety,
     lease,
+    robots,
 )
 DESCRIPTION = """\
 REST API of **sopra-teleop**, the teleoperation server of the SoPrA soft arm on its soft

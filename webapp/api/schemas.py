@@ -93,6 +93,22 @@ ARM_BUSY: dict[int | str, dict[str, Any]] = {
 # --- health, config, state, scene ------------------------------------------------------------
 
 
+class RobotPublic(BaseModel):
+    robot: str
+    this: bool
+    """The robot of the server answering."""
+    hosts: list[str]
+    """Addresses its server's page and API listen on (every interface for a wildcard)."""
+    viewer_port: int | None
+    api_port: int | None
+    token_required: bool | None
+    """Whether its commands need an operator token (reading never does)."""
+
+
+class RobotListPublic(BaseModel):
+    robots: list[RobotPublic]
+
+
 class HealthPublic(BaseModel):
     status: Literal["ok"] = "ok"
     valves_alive: bool

@@ -26,8 +26,11 @@ def stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def add_common(parser: argparse.ArgumentParser, json_output: bool = False) -> None:
-    """--config and --robot, which every command takes; --json for those that print results."""
+def add_common(
+    parser: argparse.ArgumentParser, json_output: bool = False, all_robots: bool = False
+) -> None:
+    """--config and --robot, which every command takes; --json for those that print results.
+    `all_robots`: no --robot means every robot on the network (its value is then None)."""
     if json_output:
         parser.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     parser.add_argument(
@@ -39,9 +42,10 @@ def add_common(parser: argparse.ArgumentParser, json_output: bool = False) -> No
     )
     parser.add_argument(
         "--robot",
-        default=DEFAULT_ROBOT,
+        default=None if all_robots else DEFAULT_ROBOT,
         metavar="ID",
-        help=f"robot id in the Zenoh namespace sopra/<ID> (default {DEFAULT_ROBOT})",
+        help="robot id in the Zenoh namespace sopra/<ID> (default "
+        + ("every robot on the network)" if all_robots else f"{DEFAULT_ROBOT})"),
     )
 
 

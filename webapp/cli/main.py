@@ -16,6 +16,7 @@ from webapp.cli import (
     experiment_cmd,
     monitor_cmd,
     recording_cmd,
+    router_cmd,
     serve_cmd,
     urdf_cmd,
     workspace_cmd,
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         monitor_cmd,
         experiment_cmd,
         recording_cmd,
+        router_cmd,
     ):
         command.register(sub)
     return parser

@@ -16,13 +16,16 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
     from control.description import load_description
     from control.model import channel_names
-    from webapp.monitor import Monitor, render
+    from webapp.monitor import RobotsMonitor, render_robots
 
     description = load_description(args.config)
-    keys = robot_keys(args)
+    if args.robot is not None:
+        robot_keys(args)  # a bad id: exit 2
     if args.seconds is not None and args.seconds <= 0:
         raise UsageError("--seconds must be > 0")
-    monitor = Monitor(zenoh_settings(args), keys, description.n_channels)
+    if args.interval <= 0:
+        raise UsageError("--interval must be > 0")
+    monitor = RobotsMonitor(zenoh_settings(args), description.n_channels, args.robot)
     names = channel_names(description)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -30,16 +33,21 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     deadline = None if args.seconds is None else time.monotonic() + args.seconds
     try:
         if args.json:
-            stop.wait(args.seconds if args.seconds is not None else 2.0)
-            print(json.dumps(monitor.snapshot()))
+            # One JSON line per interval, the last at the deadline.
+            while not stop.is_set():
+                left = None if deadline is None else deadline - time.monotonic()
+                stop.wait(args.interval if left is None else max(0.0, min(args.interval, left)))
+                print(json.dumps(monitor.snapshot()), flush=True)
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
             return 0
         from rich.live import Live
 
-        with Live(render(monitor.snapshot(), args.robot, names), refresh_per_second=10) as live:
+        with Live(render_robots(monitor.snapshot(), names), refresh_per_second=10) as live:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 stop.wait(0.1)
-                live.update(render(monitor.snapshot(), args.robot, names))
-    except KeyboardInterrupt:
+                live.update(render_robots(monitor.snapshot(), names))
+    except (KeyboardInterrupt, BrokenPipeError):
         pass
     finally:
         monitor.close()
@@ -49,15 +57,22 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "monitor",
-        help="live telemetry in the terminal (this or another machine)",
-        description="Shows the server's telemetry and events and the bridges' mocap frames "
-        "and valve state, with their rates and ages. From another machine: "
-        "--zenoh-connect tcp/HOST:7447.",
+        help="live telemetry of every robot on the network, in the terminal",
+        description="Shows each robot's server telemetry and events and its bridges' mocap "
+        "frames and valve state, with their rates and ages. Without --robot it lists every "
+        "robot whose server or bridges are alive (Zenoh liveliness) and shows each. From "
+        "another machine: --zenoh-connect tcp/HOST:7447 (the server, or `sopra router`).",
     )
-    add_common(p)
+    add_common(p, all_robots=True)
     add_zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen=None)
     p.add_argument("--seconds", type=float, default=None, metavar="S", help="stop after S s")
     p.add_argument(
-        "--json", action="store_true", help="print one snapshot (after --seconds, default 2 s)"
+        "--json",
+        action="store_true",
+        help='print one JSON line per --interval ({"t_ns", "robots": {ID: state}}) '
+        "instead of the live display",
+    )
+    p.add_argument(
+        "--interval", type=float, default=1.0, metavar="S", help="--json line interval (1 s)"
     )
     p.set_defaults(func=cmd_monitor)

@@ -32,6 +32,7 @@ from control.description import RobotDescription
 from control.estimator import Estimator
 from control.model import Robot, channel_names
 from control.reach import Reach, solve_reach
+from hw.addresses import reachable_hosts
 from hw.keys import DEFAULT_ROBOT, Keys, validate_robot_id
 from hw.link import Link
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState
@@ -195,6 +196,7 @@ class Runtime:
             # Zenoh's threads start with the first session: they inherit FIFO below the loop.
             with spawning_at(enabled=self.settings.realtime) as link_scheduling:
                 self.link.start()
+            self.link.serve_info(self.reach_info())
             controller = Controller(self.robot)
             self.control = ControlLoop(
                 controller,
@@ -272,6 +274,23 @@ class Runtime:
 
     def unsubscribe(self, queue: asyncio.Queue[TelemetryState]) -> None:
         self._streams.discard(queue)
+
+    def reach_info(self) -> dict[str, Any]:
+        """How other machines reach this server's page and API (`sopra/<robot>/info`)."""
+        s = self.settings
+        return {
+            "hosts": reachable_hosts(s.host),
+            "viewer_port": s.viser_port,
+            "api_port": s.api_port,
+            "token_required": s.token is not None,
+        }
+
+    async def robots(self) -> dict[str, dict[str, Any]]:
+        """Every robot whose server is alive on the network, with its `reach_info`."""
+        link = self.link
+        if link is None or not link.is_open:
+            return {}
+        return await asyncio.to_thread(link.robots)
 
     def event(self, kind: str, detail: str, **data: Any) -> None:
         """Record and publish a `telemetry/events` message (on the main loop's thread)."""

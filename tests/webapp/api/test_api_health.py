@@ -96,6 +96,24 @@ def test_landing_page_links_docs_and_viewer(http: httpx.Client) -> None:
     assert 'href="/docs"' in page
     assert "viewer-link" in page and "viser_port" in page
     assert "/api/telemetry/stream" in page and "EventSource" in page
+    # The robots this server sees, and a token field that never shows the token.
+    assert 'fetch("/api/robots")' in page and 'id="robots"' in page
+    assert '<input id="token" type="password"' in page and "prompt(" not in page
+
+
+def test_robots_lists_this_server_with_how_to_reach_it(
+    http: httpx.Client, live: LiveServer
+) -> None:
+    """GET /api/robots: this robot (found by its own liveliness token), its ports and hosts."""
+    r = http.get("/api/robots")
+    assert r.status_code == 200
+    robots = {x["robot"]: x for x in r.json()["robots"]}
+    me = robots[live.settings.robot]
+    assert me["this"] is True and me["token_required"] is False
+    assert (
+        me["viewer_port"] == live.settings.viser_port and me["api_port"] == live.settings.api_port
+    )
+    assert me["hosts"] == [live.settings.host]
 
 
 def test_openapi_lists_every_path(http: httpx.Client) -> None:
@@ -119,6 +137,7 @@ def test_openapi_lists_every_path(http: httpx.Client) -> None:
         "/api/reset": {"post"},
         "/api/telemetry/stream": {"get"},
         "/api/telemetry/events": {"get"},
+        "/api/robots": {"get"},
     }
     for path, methods in expected.items():
         assert path in paths, path
