@@ -49,7 +49,7 @@ def tip(api: str) -> np.ndarray:
 @pytest.mark.system
 @pytest.mark.timeout(600)
 def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
-    """arm0 is sent to a target 4 cm away; arm1 holds. On the wire (a plain Zenoh
+    """arm0 is sent to a target 6 cm away; arm1 holds. On the wire (a plain Zenoh
     subscriber on the router): each robot's valve commands come from one sender only (its
     seq strictly increases) and arm1's keep its holding pressures; arm1's tip does not move.
     Each server's `GET /api/robots` lists both; `sopra monitor --json` through the router
@@ -84,7 +84,7 @@ def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
         home = {robot: tip(s.api) for robot, s in servers.items()}
         with lock:
             before = {robot: len(c) for robot, c in commands.items()}
-        target = home["arm0"] + np.array([0.04, 0.0, 0.0])
+        target = np.array([0.03, 0.0, -0.31])  # reachable from the arm's rest, 6 cm up
         put = httpx.put(
             f"{servers['arm0'].api}/api/target", json={"position_m": target.tolist()}, timeout=10
         )

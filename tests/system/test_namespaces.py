@@ -7,110 +7,41 @@ goes through the router). Skipped, with the reason, where namespaces cannot be m
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
-import sys
 import textwrap
 import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from sopra_test_support import REPO
 
+from webapp.bench.netns import A_IP, B_A_IP, B_C_IP, Namespaces, unavailable
+
 TOKEN = "lab-network-test-token"
-A_IP, B_A_IP, C_IP, B_C_IP = "10.213.1.1", "10.213.1.2", "10.213.2.1", "10.213.2.2"
 ROUTER = f"tcp/{B_A_IP}:7447"
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True, timeout=30)
+class Lab(Namespaces):
+    """The namespaces, with their processes' output in files."""
 
-
-class Namespaces:
-    """A, B, C: A ─veth─ B ─veth─ C, B forwarding IPv4."""
-
-    def __init__(self) -> None:
-        tag = uuid.uuid4().hex[:6]
-        self.names = {n: f"sopra{n}{tag}" for n in "ABC"}
-        self.created: list[str] = []
-
-    def ns(self, n: str) -> str:
-        return self.names[n]
-
-    def up(self) -> None:
-        a, b, c = (self.names[n] for n in "ABC")
-        for name in (a, b, c):
-            _ip("netns", "add", name)
-            self.created.append(name)
-            _ip("-n", name, "link", "set", "lo", "up")
-        tag = a[-6:]
-        for left, right, left_ip, right_ip in ((a, b, A_IP, B_A_IP), (c, b, C_IP, B_C_IP)):
-            l_if, r_if = f"v{left[5]}{tag}", f"v{left[5]}b{tag}"
-            _ip("link", "add", l_if, "type", "veth", "peer", "name", r_if)
-            _ip("link", "set", l_if, "netns", left)
-            _ip("link", "set", r_if, "netns", right)
-            _ip("-n", left, "addr", "add", f"{left_ip}/24", "dev", l_if)
-            _ip("-n", right, "addr", "add", f"{right_ip}/24", "dev", r_if)
-            _ip("-n", left, "link", "set", l_if, "up")
-            _ip("-n", right, "link", "set", r_if, "up")
-            _ip("-n", left, "route", "add", "default", "via", right_ip)
-        subprocess.run(
-            ["ip", "netns", "exec", b, "sysctl", "-qw", "net.ipv4.ip_forward=1"],
-            check=True,
-            timeout=30,
-        )
-
-    def down(self) -> None:
-        for name in reversed(self.created):  # deleting a namespace deletes its veth ends
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=30)
-
-    def popen(self, n: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    def popen_logged(self, n: str, args: list[str], log: Path) -> subprocess.Popen[bytes]:
         with log.open("wb") as out:
-            return subprocess.Popen(
-                ["ip", "netns", "exec", self.names[n], sys.executable, *args],
-                cwd=REPO,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
+            return self.popen(n, args, out, cwd=REPO)
 
     def run(self, n: str, args: list[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            ["ip", "netns", "exec", self.names[n], sys.executable, *args],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=timeout_s,
+            self.command(n, args), cwd=REPO, capture_output=True, text=True, timeout=timeout_s
         )
 
 
-def namespaces_unavailable() -> str | None:
-    """Why this machine cannot make the namespaces, or None."""
-    if not sys.platform.startswith("linux"):
-        return "network namespaces are Linux's"
-    if shutil.which("ip") is None:
-        return "no `ip` command (iproute2)"
-    probe = f"sopraprobe{os.getpid()}"
-    done = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
-    if done.returncode != 0:
-        return f"cannot create a network namespace here: {done.stderr.strip()}"
-    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
-    return None
-
-
 @pytest.fixture
-def lab() -> Iterator[Namespaces]:
-    reason = namespaces_unavailable()
+def lab() -> Iterator[Lab]:
+    reason = unavailable()
     if reason is not None:
         pytest.skip(reason)
-    lab = Namespaces()
-    try:
-        lab.up()
+    with Lab() as lab:
         yield lab
-    finally:
-        lab.down()
 
 
 def wait_for_line(log: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
@@ -131,7 +62,7 @@ REST_FROM_C = textwrap.dedent(
     out = {{}}
     state = httpx.get(api + "/api/state", timeout=10).json()
     home = state["tip_position_m"]
-    target = [home[0] + 0.03, home[1], home[2]]
+    target = [0.03, 0.0, -0.31]  # reachable from the arm's rest
     out["without_token"] = httpx.put(api + "/api/target", json={{"position_m": target}},
                                      timeout=10).status_code
     out["with_token"] = httpx.put(api + "/api/target", json={{"position_m": target}},
@@ -148,12 +79,13 @@ REST_FROM_C = textwrap.dedent(
     """
 )
 
-# Inside C: a plain Zenoh subscriber on arm0's telemetry through the router, for 3 s.
+# Inside C: a plain Zenoh subscriber on arm0's telemetry through the router, for 3 s (a
+# client: a peer behind a router gets only what reaches it directly).
 SUBSCRIBER_IN_C = textwrap.dedent(
     f"""
     import json, time, zenoh
     config = zenoh.Config()
-    config.insert_json5("mode", '"peer"')
+    config.insert_json5("mode", '"client"')
     config.insert_json5("connect/endpoints", json.dumps(["tcp/{B_C_IP}:7447"]))
     config.insert_json5("listen/endpoints", "[]")
     config.insert_json5("scouting/multicast/enabled", "false")
@@ -169,11 +101,11 @@ SUBSCRIBER_IN_C = textwrap.dedent(
 
 @pytest.mark.system
 @pytest.mark.timeout(600)
-def test_a_lab_of_three_machines_through_the_router(lab: Namespaces, tmp_path: Path) -> None:
-    router = lab.popen(
+def test_a_lab_of_three_machines_through_the_router(lab: Lab, tmp_path: Path) -> None:
+    router = lab.popen_logged(
         "B", ["-m", "webapp.cli", "router", "--listen", "tcp/0.0.0.0:7447"], tmp_path / "router.log"
     )
-    serve = lab.popen(
+    serve = lab.popen_logged(
         "A",
         [
             *["-m", "webapp.cli", "serve", "--robot", "arm0", "--host", A_IP, "--token", TOKEN],

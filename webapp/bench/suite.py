@@ -76,7 +76,19 @@ def bench_fk_batch(robot: Robot, batch: int = 100_000, repeats: int = 5, seed: i
     return float(np.median(rates))
 
 
-PARTS = ("model", "fk", "plant", "zenoh", "control", "loop", "api", "served", "festo", "qualisys")
+PARTS = (
+    "model",
+    "fk",
+    "plant",
+    "zenoh",
+    "control",
+    "loop",
+    "api",
+    "served",
+    "festo",
+    "qualisys",
+    "remote",
+)
 """What `sopra bench --only` can pick."""
 
 
@@ -157,6 +169,11 @@ def run_bench(
         say(f"Festo bridge cycle (FC16 + FC03) beside bare pymodbus, then {festo_s:g} s at 200 Hz…")
         festo = bench_festo_cycle(seconds=festo_s)
         out["festo_cycle_us"] = dataclasses.asdict(festo)
+    if "remote" in only:
+        from webapp.bench.remote import bench_remote
+
+        say("telemetry to another machine: through sopra router and directly, 10 s each at once…")
+        out["remote_telemetry_us"] = bench_remote()
     if "qualisys" in only:
         from webapp.bench.qualisys_frame import bench_qualisys_frame
 
@@ -272,6 +289,14 @@ def format_report(result: dict[str, Any]) -> str:
         from webapp.bench.festo_cycle import FestoCycleBench
 
         out(FestoCycleBench(**result["festo_cycle_us"]).format_report())
+    if "remote_telemetry_us" in result:
+        r = result["remote_telemetry_us"]
+        via, direct = r["through_router"], r["direct"]
+        out(
+            f"remote_telemetry_us through sopra router p50 {via['p50']:.0f} p99 {via['p99']:.0f}; "
+            f"direct p50 {direct['p50']:.0f} p99 {direct['p99']:.0f} ({via['samples']} and "
+            f"{direct['samples']} states, {r['where']}): p99 ×{r['ratio_p99']:.2f} (goal ≤ 2)"
+        )
     if "qualisys_frame_us" in result:
         from webapp.bench.qualisys_frame import QualisysFrameBench
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import threading
 import time
@@ -25,7 +26,12 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         raise UsageError("--seconds must be > 0")
     if args.interval <= 0:
         raise UsageError("--interval must be > 0")
-    monitor = RobotsMonitor(zenoh_settings(args), description.n_channels, args.robot)
+    settings = zenoh_settings(args)
+    if not settings.listen:
+        # A Zenoh client: whatever it connects to (a router, or a server's peer) forwards
+        # it everything; a peer behind a router would get only what reaches it directly.
+        settings = dataclasses.replace(settings, mode="client")
+    monitor = RobotsMonitor(settings, description.n_channels, args.robot)
     names = channel_names(description)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

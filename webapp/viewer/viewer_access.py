@@ -32,6 +32,17 @@ def lease_client(client_id: int) -> str:
     return f"{CLIENT_PREFIX}{client_id}"
 
 
+def masked_input_style(field: viser.GuiTextHandle) -> str:
+    """A <style> that draws `field`'s characters as dots, as a password field does (viser's
+    text input has no password type): the input sits beside its label, whose `for` is the
+    field's id (label → Text → Box → Flex, the Flex holding the input)."""
+    uuid = field._impl.uuid
+    return (
+        f'<style>div:has(> div > p > label[for="{uuid}"]) input '
+        "{ -webkit-text-security: disc; text-security: disc; }</style>"
+    )
+
+
 class ViewerAccess:
     """Per-browser identity, token entry and lease checks of one viewer."""
 
@@ -58,6 +69,7 @@ class ViewerAccess:
             field = client.gui.add_text(
                 "Operator token", "", hint="Needed to command; the e-stop works without it"
             )
+            client.gui.add_html(masked_input_style(field))
 
         @field.on_update
         def _(event: viser.GuiEvent) -> None:

@@ -133,6 +133,12 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
     lo, hi = doc["plant_realtime_factor_range"]
     assert 0 < lo <= doc["plant_realtime_factor"] <= hi
+    remote = doc["remote_telemetry_us"]
+    for path in ("through_router", "direct"):
+        assert remote[path]["samples"] > 100 and remote[path]["p99"] >= remote[path]["p50"] > 0
+    assert remote["ratio_p99"] == pytest.approx(
+        remote["through_router"]["p99"] / remote["direct"]["p99"]
+    )
     lo, hi = doc["rod_plant_realtime_factor_range"]
     assert 0 < lo <= doc["rod_plant_realtime_factor"] <= hi
     assert doc["rod_to_pcc_realtime_ratio"] == pytest.approx(
