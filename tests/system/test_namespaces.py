@@ -155,3 +155,65 @@ def test_a_lab_of_three_machines_through_the_router(lab: Lab, tmp_path: Path) ->
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+@pytest.mark.system
+@pytest.mark.timeout(600)
+def test_bridges_on_another_machine_find_the_server_through_the_router(
+    lab: Lab, tmp_path: Path
+) -> None:
+    """The README's layout: the bridges' machine (C, here the simulated plant) and the
+    control PC (A, `sopra serve --bridges none` listening on its address) both connect to
+    the router (B) only; the bridges find the server through it and the arm comes alive."""
+    router = lab.popen_logged(
+        "B", ["-m", "webapp.cli", "router", "--listen", "tcp/0.0.0.0:7447"], tmp_path / "router.log"
+    )
+    serve = bridge = None
+    try:
+        wait_for_line(tmp_path / "router.log", "listening on", router, 30)
+        serve = lab.popen_logged(
+            "A",
+            [
+                *["-m", "webapp.cli", "serve", "--robot", "arm0", "--bridges", "none"],
+                *["--host", A_IP, "--token", TOKEN, "--zenoh-listen", "tcp/0.0.0.0:7447"],
+                *["--zenoh-connect", ROUTER, "--data-dir", str(tmp_path / "data")],
+            ],
+            tmp_path / "serve.log",
+        )
+        bridge = lab.popen_logged(
+            "C",
+            [
+                "-m",
+                "webapp.cli",
+                "bridge",
+                "sim",
+                "--robot",
+                "arm0",
+                "--zenoh-connect",
+                f"tcp/{B_C_IP}:7447",
+            ],
+            tmp_path / "bridge.log",
+        )
+        wait_for_line(tmp_path / "serve.log", "Ctrl-C stops everything", serve, 120)
+        probe = (
+            "import httpx, time\n"
+            f"api = 'http://{A_IP}:8000/api/health'\n"
+            "deadline = time.monotonic() + 60\n"
+            "while time.monotonic() < deadline:\n"
+            "    h = httpx.get(api, timeout=5).json()\n"
+            "    if h['valves_alive'] and h['mocap_alive'] and h['mode'] == 'holding': break\n"
+            "    time.sleep(0.3)\n"
+            "print(h)\n"
+        )
+        health = lab.run("C", ["-c", probe], 120)
+        assert health.returncode == 0, health.stderr
+        assert "'mode': 'holding'" in health.stdout and "'missing_bridges': []" in health.stdout
+    finally:
+        for proc in (bridge, serve, router):
+            if proc is not None:
+                proc.terminate()
+                try:
+                    proc.wait(20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
