@@ -16,6 +16,7 @@ from webapp.cli import (
     experiment_cmd,
     monitor_cmd,
     recording_cmd,
+    replay_cmd,
     router_cmd,
     serve_cmd,
     urdf_cmd,
@@ -40,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         monitor_cmd,
         experiment_cmd,
         recording_cmd,
+        replay_cmd,
         router_cmd,
     ):
         command.register(sub)

@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 import viser
-import viser._messages as viser_messages
 
 from control.model import Robot
 from hw.messages import TelemetryState
@@ -41,6 +40,7 @@ from webapp.viewer.objects_view import ObjectsView
 from webapp.viewer.panels import Panels
 from webapp.viewer.pick_plan import ReachChecker, plan_pick_place
 from webapp.viewer.redraw import DEFAULT_RATE_HZ, check_rate_hz
+from webapp.viewer.stage import set_the_stage
 from webapp.viewer.status import status_markdown
 from webapp.viewer.target_gizmo import TargetGizmo
 from webapp.viewer.traces import TraceView, active_trajectory
@@ -48,9 +48,6 @@ from webapp.viewer.viewer_access import ViewerAccess, notify
 from webapp.viewer.workspace_view import WorkspaceView
 
 log = logging.getLogger(__name__)
-LOOK_AT_M = np.array([0.0, 0.0, -0.22])
-CAMERA_DIRECTION = np.array([0.75, -0.6, 0.45])
-CAMERA_DISTANCE_M = 0.65
 PLOT_WINDOW_S = 10.0
 PLOT_SAMPLE_S = 0.04
 SLOW_PERIOD_S = 0.2
@@ -122,23 +119,8 @@ class Viewer:
         self.workspace.start()
 
     def _build(self, server: viser.ViserServer) -> None:
-        server.gui.configure_theme(control_width="medium", show_share_button=False)
-        # A share URL is a public tunnel past every access rule: hiding the button is not
-        # enough, a browser can still send the request, so viser's handler goes too.
-        for message in (viser_messages.ShareUrlRequest, viser_messages.ShareUrlDisconnect):
-            with contextlib.suppress(AssertionError, KeyError):
-                server._websock_server.unregister_handler(message)
+        set_the_stage(server, f"SoPrA · {self.runtime.settings.robot}")
         self.access = ViewerAccess(server, self.runtime)
-        server.gui.set_panel_label(f"SoPrA · {self.runtime.settings.robot}")
-        server.scene.set_up_direction("+z")
-        server.scene.configure_environment_map("city", environment_intensity=0.6)
-        camera = server.initial_camera
-        camera.look_at = tuple(LOOK_AT_M)
-        direction = CAMERA_DIRECTION / np.linalg.norm(CAMERA_DIRECTION)
-        camera.position = tuple(LOOK_AT_M + CAMERA_DISTANCE_M * direction)
-        camera.up = (0.0, 0.0, 1.0)
-        camera.fov = np.deg2rad(55.0)
-        server.scene.add_frame("/world", axes_length=0.05, axes_radius=0.0015)
         description = self.runtime.description
         self.arm = ArmView(server, description)
         self.objects = ObjectsView(server, self.runtime.scene_catalog)

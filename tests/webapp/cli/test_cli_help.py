@@ -42,6 +42,7 @@ def test_the_command_tree_is_the_documented_one() -> None:
     assert ("experiment", "tracking") in COMMANDS
     for action in ("list", "info", "recover"):
         assert ("recording", action) in COMMANDS
+    assert ("router",) in COMMANDS and ("replay",) in COMMANDS
 
 
 @pytest.mark.parametrize("path", COMMANDS, ids=[" ".join(p) for p in COMMANDS])

@@ -70,3 +70,11 @@ def test_a_missing_file_is_a_usage_error(tmp_path: Path) -> None:
         assert result.stderr.strip() == f"sopra: error: no such recording: {tmp_path / 'nope.mcap'}"
     empty = sopra("recording", "list", "--data-dir", str(tmp_path))
     assert empty.returncode == 0 and "no recordings in" in empty.stderr
+
+
+def test_replay_of_nothing_is_a_usage_error(tmp_path: Path) -> None:
+    """`sopra replay` with a missing file, or a directory without recordings, exits 2."""
+    missing = sopra("replay", str(tmp_path / "nope.mcap"))
+    assert missing.returncode == 2 and "no such recording" in missing.stderr
+    empty = sopra("replay", str(tmp_path))
+    assert empty.returncode == 2 and "no recordings" in empty.stderr

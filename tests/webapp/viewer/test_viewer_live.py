@@ -30,7 +30,8 @@ from webapp.core.runtime import UnreachableTargetError
 from webapp.core.task_runner import FINAL
 from webapp.viewer.arm_view import RIGID_NAME
 from webapp.viewer.pick_plan import SIDE_STEP_M
-from webapp.viewer.viewer import LOOK_AT_M, Viewer
+from webapp.viewer.stage import LOOK_AT_M
+from webapp.viewer.viewer import Viewer
 
 pytestmark = pytest.mark.timeout(60)
 Stats = dict[str, Any]

@@ -1,0 +1,115 @@
+"""`sopra replay` (webapp/replay.py): a helix recorded by a real `sopra serve` (its simulated
+plant, the trajectory posted over REST) replays; at each time the slider is put to, the
+arm's tip in the replayed scene (read off the messages viser sends a browser, as the viewer
+tests do) is where the recording had it."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import viser._messages as vm
+from sopra_test_support import ServeProcess, free_port
+
+from control.description import load_description
+from control.model import Robot
+from webapp.core.recording import recording_files
+from webapp.replay import Replay, load_timeline
+
+sys.path.insert(0, str(Path(__file__).parent / "viewer"))
+from viser_ws_client import BrowserClient
+
+GRIPPER = "/arm/gripper"
+
+
+@pytest.fixture(scope="module")
+def helix_recording(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """The recordings of a `sopra serve` run that tracked the paper's helix."""
+    tmp = tmp_path_factory.mktemp("helix")
+    served = ServeProcess(tmp / "data", "replaytest", tmp / "serve.log")
+    try:
+        served.wait_live()
+        client = httpx.Client(base_url=served.api, timeout=10)
+        task = client.post("/api/tasks", json={"kind": "trajectory", "shape": "helix"})
+        assert task.status_code == 202, task.text
+        deadline = time.monotonic() + 300
+        while client.get(f"/api/tasks/{task.json()['id']}").json()["status"] in (
+            "queued",
+            "running",
+        ):
+            assert time.monotonic() < deadline, "the helix did not finish"
+            time.sleep(0.5)
+    finally:
+        served.stop()
+    return recording_files(tmp / "data" / "recordings")
+
+
+def positions_of(received: list[tuple[float, dict]], name: str) -> list[np.ndarray]:
+    """Every position viser sent a browser for scene node `name`, in order."""
+    return [
+        np.array(m["position"])
+        for _t, m in received
+        if m["type"] == "SetPositionMessage" and m["name"] == name
+    ]
+
+
+@pytest.mark.system
+@pytest.mark.timeout(600)
+def test_a_recorded_helix_replays_where_it_was(helix_recording: list[Path]) -> None:
+    timeline = load_timeline(helix_recording)
+    assert timeline.duration_s > 20.0  # the helix is 20 s, plus the move to its start
+    description = load_description()
+    robot = Robot(description)
+    # How far the drawn tip (the model's forward kinematics of the estimated q) may be from
+    # the recorded tip (measured by mocap), as this recording itself shows it while the arm
+    # was controlled (before the first estimate, q is all zeros).
+    gap = max(
+        np.linalg.norm(robot.tip_pose(np.array(s.q))[:3, 3] - np.array(s.tip_position_m))
+        for s in timeline.states
+        if s.mode in ("holding", "running")
+    )
+    assert gap < 0.01
+    replay = Replay(timeline, description, port=free_port())
+    replay.start()
+    try:
+
+        async def scenario() -> list[tuple[float, np.ndarray, int]]:
+            out = []
+            async with BrowserClient(replay.port) as browser:
+                await browser.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
+                slider = await browser.gui_uuid("Time [s]")
+                for t_s in np.linspace(2.0, timeline.duration_s - 1.0, 8):
+                    await browser.send(vm.GuiUpdateMessage(slider, {"value": float(t_s)}))
+                    deadline = time.monotonic() + 10
+                    while replay.shown_index != timeline.index_at(float(t_s)):
+                        assert time.monotonic() < deadline, f"t = {t_s:.2f} s never shown"
+                        await asyncio.sleep(0.05)
+                    # viser sends a property only when it changed: the newest position sent
+                    # (after the send window of the redraw) is what the browser shows.
+                    await asyncio.sleep(0.3)
+                    drawn = positions_of(browser.received, GRIPPER)[-1]
+                    out.append((float(t_s), drawn, replay.shown_index))
+            return out
+
+        shown = asyncio.run(scenario())
+    finally:
+        replay.stop()
+    errors = []
+    for t_s, drawn, index in shown:
+        assert index == timeline.index_at(t_s)
+        state = timeline.states[index]
+        np.testing.assert_allclose(drawn, robot.tip_pose(np.array(state.q))[:3, 3], atol=1e-6)
+        errors.append(float(np.linalg.norm(drawn - np.array(state.tip_position_m))))
+    print(
+        f"\nreplayed tip vs recorded tip at {len(shown)} times: max {max(errors) * 1e3:.2f} mm "
+        f"(the recording's own model-vs-mocap gap {gap * 1e3:.2f} mm)"
+    )
+    assert max(errors) <= gap + 1e-6
+    # The tip moved along the helix: the shown positions are not all one point.
+    spread = np.ptp(np.array([d for _, d, _ in shown]), axis=0).max()
+    assert spread > 0.02
