@@ -88,6 +88,7 @@ PARTS = (
     "festo",
     "qualisys",
     "remote",
+    "recovery",
 )
 """What `sopra bench --only` can pick."""
 
@@ -174,6 +175,11 @@ def run_bench(
 
         say("telemetry to another machine: through sopra router and directly, 10 s each at once…")
         out["remote_telemetry_us"] = bench_remote()
+    if "recovery" in only:
+        from webapp.bench.recovery import bench_recovery
+
+        say("recovering a crash-cut recording of 60 s of served traffic…")
+        out["recording_recovery_s"] = bench_recovery()
     if "qualisys" in only:
         from webapp.bench.qualisys_frame import bench_qualisys_frame
 
@@ -296,6 +302,13 @@ def format_report(result: dict[str, Any]) -> str:
             f"remote_telemetry_us through sopra router p50 {via['p50']:.0f} p99 {via['p99']:.0f}; "
             f"direct p50 {direct['p50']:.0f} p99 {direct['p99']:.0f} ({via['samples']} and "
             f"{direct['samples']} states, {r['where']}): p99 ×{r['ratio_p99']:.2f} (goal ≤ 2)"
+        )
+    if "recording_recovery_s" in result:
+        r = result["recording_recovery_s"]
+        out(
+            f"recording_recovery_s {r['seconds']:.2f} s for {r['recorded_s']:.0f} s of served "
+            f"traffic ({r['messages_recovered']} of {r['messages_written']} messages, "
+            f"{r['bytes'] / 1e6:.1f} MB, cut as kill -9 leaves it) (goal ≤ 2 s)"
         )
     if "qualisys_frame_us" in result:
         from webapp.bench.qualisys_frame import QualisysFrameBench

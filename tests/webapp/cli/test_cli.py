@@ -133,6 +133,9 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert doc["fk_batch_per_s"] > 0 and doc["plant_realtime_factor"] > 0
     lo, hi = doc["plant_realtime_factor_range"]
     assert 0 < lo <= doc["plant_realtime_factor"] <= hi
+    recovery = doc["recording_recovery_s"]
+    assert recovery["seconds"] > 0 and recovery["recorded_s"] == 60.0
+    assert 0.9 * recovery["messages_written"] <= recovery["messages_recovered"]
     remote = doc["remote_telemetry_us"]
     for path in ("through_router", "direct"):
         assert remote[path]["samples"] > 100 and remote[path]["p99"] >= remote[path]["p50"] > 0
