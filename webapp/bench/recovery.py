@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hw.messages import MocapBody, MocapFrame, TelemetryState, ValveCommand, ValveState
 from webapp.core.recording import Recorder, recording_files
 from webapp.core.recording_recovery import is_complete, recover
@@ -24,9 +26,10 @@ def _served_traffic(recorder: Recorder, seconds: float) -> int:
     """Record `seconds` of the served streams (stamped as if live); messages recorded."""
     t0 = time.time_ns()
     n = 0
+    rng = np.random.default_rng(0)  # varied values: they compress as live ones do
     for k in range(int(seconds * 200)):
         t_ns = t0 + k * 5_000_000
-        p = [1000.0 * (k % 50)] * 8
+        p = rng.uniform(0.0, 6e4, 8).tolist()
         recorder.record(
             "valves/cmd", ValveCommand(seq=k, t_ns=t_ns, pressure_pa=p, gripper_closed=False)
         )
