@@ -1,6 +1,7 @@
 """Recording of everything the server receives and sends to MCAP files (`Recorder`).
 
-Channels (JSON message encoding, one JSON schema each): `commands` (every command the
+Channels (JSON message encoding, one JSON schema each; the MCAP topic of each is its Zenoh
+key `sopra/<robot>/…`, `TOPIC_OF_CHANNEL`): `commands` (every command the
 runtime received, with the client and a per-server command seq), `api/requests` (every
 mutating REST request and its status), `valves/cmd`, `valves/state`, `mocap/frame`,
 `telemetry/state` and `telemetry/events` (mode changes, faults, task transitions).
@@ -40,6 +41,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from hw.keys import DEFAULT_ROBOT, NAMESPACE
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState, ValveCommand, ValveState
 
 log = logging.getLogger(__name__)
@@ -75,6 +77,33 @@ CHANNEL_TYPES: dict[str, type] = {
     "telemetry/events": TelemetryEvent,
 }
 """Every channel a recording has and the type of its `msg`."""
+
+TOPIC_OF_CHANNEL: dict[str, str] = {
+    "commands": "server/commands",
+    "api/requests": "server/api_requests",
+    "valves/cmd": "hw/valves/cmd",
+    "valves/state": "hw/valves/state",
+    "mocap/frame": "hw/mocap/frame",
+    "telemetry/state": "telemetry/state",
+    "telemetry/events": "telemetry/events",
+}
+"""The MCAP topic of each channel below `sopra/<robot>/`: the Zenoh key it travels on (the
+two the server keeps to itself under `server/`), so MCAP tools show the wire's names."""
+_CHANNEL_OF_TOPIC = {topic: channel for channel, topic in TOPIC_OF_CHANNEL.items()}
+
+
+def topic_of(channel: str, robot: str) -> str:
+    """`sopra/<robot>/<key>` of a channel."""
+    return f"{NAMESPACE}/{robot}/{TOPIC_OF_CHANNEL[channel]}"
+
+
+def channel_of(topic: str) -> str:
+    """The channel of an MCAP topic (files written before topics were keys: as it is)."""
+    parts = topic.split("/", 2)
+    if len(parts) == 3 and parts[0] == NAMESPACE:
+        return _CHANNEL_OF_TOPIC.get(parts[2], topic)
+    return topic
+
 
 client_label: contextvars.ContextVar[str] = contextvars.ContextVar("sopra_client", default="server")
 """Who the commands of the current request / job come from (see `as_client`)."""
@@ -141,10 +170,13 @@ class _File:
         self.writer.start(profile="", library="sopra-teleop")
         self.writer.add_metadata("sopra", metadata)
         self.channel_ids: dict[str, int] = {}
+        robot = metadata.get("robot", DEFAULT_ROBOT)
         for channel in CHANNEL_TYPES:
             schema = json.dumps(envelope_schema(channel)).encode()
             schema_id = self.writer.register_schema(channel, "jsonschema", schema)
-            self.channel_ids[channel] = self.writer.register_channel(channel, "json", schema_id)
+            self.channel_ids[channel] = self.writer.register_channel(
+                topic_of(channel, robot), "json", schema_id
+            )
         self.opened_s = time.monotonic()
 
     def size(self) -> int:
@@ -360,10 +392,11 @@ def read_recording(path: Path | str, channels: set[str] | None = None) -> Iterat
                 return
             except (McapError, struct.error):  # truncated: the writer was killed mid-file
                 return
-            if channels is not None and channel.topic not in channels:
+            name = channel_of(channel.topic)
+            if channels is not None and name not in channels:
                 continue
             yield RecordedMessage(
-                channel.topic,
+                name,
                 message.sequence,
                 message.log_time,
                 message.publish_time,

@@ -50,7 +50,10 @@ def test_list_info_and_recover(tmp_path: Path) -> None:
     assert "sopra recording recover FILE" in listed.stdout
     doc = json.loads(sopra("recording", "list", "--data-dir", str(data), "--json").stdout)
     assert [d["state"] for d in doc] == ["complete", "unfinished"]
-    assert doc[1]["channels"]["telemetry/events"] >= 1 and doc[1]["metadata"]["robot"] == "cli"
+    assert (
+        doc[1]["channels"]["sopra/cli/telemetry/events"] >= 1
+        and doc[1]["metadata"]["robot"] == "cli"
+    )
 
     recovered = sopra("recording", "recover", str(done), str(cut))
     assert recovered.returncode == 0, recovered.stderr
@@ -59,7 +62,11 @@ def test_list_info_and_recover(tmp_path: Path) -> None:
     assert is_complete(cut)
 
     info = sopra("recording", "info", str(cut))
-    assert info.returncode == 0 and "complete" in info.stdout and "telemetry/events" in info.stdout
+    assert (
+        info.returncode == 0
+        and "complete" in info.stdout
+        and "sopra/cli/telemetry/events" in info.stdout
+    )
     assert "robot: cli" in info.stdout
 
 

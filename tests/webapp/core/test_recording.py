@@ -21,8 +21,10 @@ from webapp.core.recording import (
     CHANNEL_TYPES,
     Recorder,
     as_client,
+    channel_of,
     read_recording,
     recording_files,
+    topic_of,
 )
 
 REPO = Path(__file__).resolve().parents[3]
@@ -89,16 +91,19 @@ def test_round_trip(tmp_path: Path) -> None:
 
 
 def test_finished_file_has_json_channels_and_schemas(tmp_path: Path) -> None:
-    """A closed file has a summary: every channel JSON-encoded with a JSON schema."""
+    """A closed file has a summary: every channel JSON-encoded with a JSON schema, its topic
+    the Zenoh key it travels on (`sopra/<robot>/…`)."""
     rec = Recorder()
-    rec.start(tmp_path)
+    rec.start(tmp_path, {"robot": "keys"})
     rec.record("valves/cmd", _cmd(1))
     rec.close()
     with open(recording_files(tmp_path)[0], "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None
     topics = {c.topic: c for c in summary.channels.values()}
-    assert set(topics) == set(CHANNEL_TYPES)
+    assert set(topics) == {topic_of(channel, "keys") for channel in CHANNEL_TYPES}
+    assert "sopra/keys/hw/valves/cmd" in topics and "sopra/keys/telemetry/state" in topics
+    assert {channel_of(t) for t in topics} == set(CHANNEL_TYPES)
     for channel in topics.values():
         assert channel.message_encoding == "json"
         schema = summary.schemas[channel.schema_id]

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from webapp.core.recording import read_recording, recording_files
+from webapp.core.recording import channel_of, read_recording, recording_files
 from webapp.core.recording_recovery import (
     RECOVERING_SUFFIX,
     Recovery,
@@ -98,7 +98,8 @@ def test_a_killed_recording_opens_in_a_seeking_reader_after_recovery(tmp_path: P
             summary = reader.get_summary()
             assert summary is not None and summary.statistics is not None
             assert summary.chunk_indexes, path
-            got = [(c.topic, m.sequence) for _s, c, m in reader.iter_messages(log_time_order=False)]
+            messages = reader.iter_messages(log_time_order=False)
+            got = [(channel_of(c.topic), m.sequence) for _s, c, m in messages]
             assert summary.statistics.message_count == len(got)
         assert got == linear[path][: len(got)]
         total_seeking += len(got)
@@ -171,4 +172,7 @@ def test_recover_keeps_the_files_metadata_schemas_and_clocks(tmp_path: Path) -> 
     assert after == before
     info = summarize(path)
     assert info["state"] == "complete" and info["messages"] == len(before)
-    assert info["channels"]["valves/cmd"] > 0 and info["metadata"]["robot"] == "crash"
+    # Topics are the Zenoh keys the messages travel on.
+    assert info["channels"]["sopra/crash/hw/valves/cmd"] > 0
+    assert info["channels"]["sopra/crash/telemetry/events"] > 0
+    assert info["metadata"]["robot"] == "crash"
