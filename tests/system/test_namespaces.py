@@ -63,6 +63,7 @@ REST_FROM_C = textwrap.dedent(
     state = httpx.get(api + "/api/state", timeout=10).json()
     home = state["tip_position_m"]
     target = [0.03, 0.0, -0.31]  # reachable from the arm's rest
+    out["viewer_page"] = httpx.get("http://{A_IP}:8080/", timeout=10).status_code
     out["without_token"] = httpx.put(api + "/api/target", json={{"position_m": target}},
                                      timeout=10).status_code
     out["with_token"] = httpx.put(api + "/api/target", json={{"position_m": target}},
@@ -142,6 +143,7 @@ def test_a_lab_of_three_machines_through_the_router(lab: Lab, tmp_path: Path) ->
         rest = lab.run("C", ["-c", REST_FROM_C.replace("{port}", "8000")], 120)
         assert rest.returncode == 0, rest.stderr
         result = json.loads(rest.stdout)
+        assert result["viewer_page"] == 200  # the 3D view's page, from the other machine
         assert result["without_token"] == 401 and result["with_token"] == 200, result
         assert (
             sum((a - b) ** 2 for a, b in zip(result["tip"], result["target"], strict=True)) ** 0.5
