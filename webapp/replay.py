@@ -5,7 +5,7 @@ target, the tip's trace, the scene objects (from the recorded mocap frames), the
 and tip-error plots, a timeline slider, play/pause and speed. There is no control path at
 all: replay opens no Zenoh session and starts no bridge, so nothing it does can reach a
 valve; its only input is the files. Several files of one run (the recorder rotates every
-minute) play as one timeline.
+minute) play as one timeline; a directory's files all do, gaps between runs included.
 """
 
 from __future__ import annotations
@@ -123,6 +123,17 @@ class Replay:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._slider_set_by_player = False
+        self._t_s = 0.0
+        """The time on display [s]."""
+
+    @property
+    def playing(self) -> bool:
+        return self._playing.is_set()
+
+    @property
+    def shown_s(self) -> float:
+        """The recording time on display [s]."""
+        return self._t_s
 
     @property
     def port(self) -> int:
@@ -151,7 +162,7 @@ class Replay:
         )
         self.status = gui.add_markdown("")
         self.slider = gui.add_slider(
-            "Time [s]", min=0.0, max=max(tl.duration_s, 0.02), step=0.02, initial_value=0.0
+            "Time [s]", min=0.0, max=max(tl.duration_s, 0.01), step=0.01, initial_value=0.0
         )
         self.play = gui.add_button("Play / pause")
         self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1")
@@ -181,28 +192,31 @@ class Replay:
 
         @self.slider.on_update
         def _(_event: viser.GuiEvent) -> None:
-            if not self._slider_set_by_player:  # a person moved it: pause there
-                self._playing.clear()
+            if self._slider_set_by_player:  # our own move (viser calls back at once)
+                return
+            self._playing.clear()  # a person moved it: pause there
             self.show(float(self.slider.value))
 
         @self.play.on_click
         def _(_event: viser.GuiEvent) -> None:
             if self._playing.is_set():
                 self._playing.clear()
-            else:
-                if self.slider.value >= self.timeline.duration_s:
-                    self.show(0.0, move_slider=True)
-                self._playing.set()
+                return
+            if self._t_s >= self.timeline.duration_s:
+                self.show(0.0, move_slider=True)
+            self._playing.set()
 
         self.show(0.0)
         self._thread = threading.Thread(target=self._player, name="replay-player", daemon=True)
         self._thread.start()
 
     def show(self, t_s: float, move_slider: bool = False) -> None:
-        """Put the scene, plots and status at recording time `t_s` [s]."""
+        """Put the scene, plots and status at recording time `t_s` [s]; `move_slider`: the
+        slider too (the player's and Play's moves)."""
         tl = self.timeline
         t_s = min(max(0.0, t_s), tl.duration_s)
         with self._lock:
+            self._t_s = t_s
             i = tl.index_at(t_s)
             state = tl.states[i]
             self.arm.redraw_next()
@@ -210,10 +224,10 @@ class Replay:
             self.target.position = tuple(float(v) for v in state.target_position_m)
             lo = int(np.searchsorted(tl.t_s, t_s - TRACE_S))
             tips = np.array([s.tip_position_m for s in tl.states[lo : i + 1]], dtype=float)
+            self.trace.visible = len(tips) >= 2
             if len(tips) >= 2:
                 self.trace.points = polyline_segments(tips)
-            objects = tl.objects_at(t_s)
-            self.objects.update(self._object_infos(objects))
+            self.objects.update(self._object_infos(tl.objects_at(t_s)))
             self._plots(t_s)
             self.status.content = (
                 f"t = {t_s:.2f} s · mode **{state.mode}** · tip error "
@@ -222,12 +236,12 @@ class Replay:
                 + (f" · faults: {', '.join(state.faults)}" if state.faults else "")
             )
             self.shown_index = i
-            if move_slider:
-                self._slider_set_by_player = True
-                try:
-                    self.slider.value = round(t_s / 0.02) * 0.02
-                finally:
-                    self._slider_set_by_player = False
+        if move_slider:  # outside the lock: viser runs the slider's callback right here
+            self._slider_set_by_player = True
+            try:
+                self.slider.value = t_s
+            finally:
+                self._slider_set_by_player = False
 
     def _object_infos(self, objects: dict[str, list[float]]) -> list[SceneObjectInfo]:
         catalog = self._catalog
@@ -240,9 +254,7 @@ class Replay:
     def _plots(self, t_s: float) -> None:
         tl = self.timeline
         lo = int(np.searchsorted(tl.t_s, t_s - PLOT_WINDOW_S))
-        hi = tl.index_at(t_s) + 1
-        if hi - lo < 2:
-            return
+        hi = max(tl.index_at(t_s) + 1, lo + 2)  # two points at least: a plot needs a line
         t = tl.t_s[lo:hi]
         states = tl.states[lo:hi]
         self.error_plot.data = (t, np.array([s.tip_error_m * 100 for s in states]))
@@ -250,12 +262,14 @@ class Replay:
         self.pressure_plot.data = (t, *[pressures[:, k] for k in range(pressures.shape[1])])
 
     def _player(self) -> None:
+        """While playing, advance the shown time by wall time × speed (kept as a float: the
+        slider's 0.02 s steps would round slow speeds to a standstill)."""
         period = 1.0 / PLAY_RATE_HZ
         last = time.monotonic()
         while not self._stop.wait(period):
             now = time.monotonic()
             if self._playing.is_set():
-                t = float(self.slider.value) + (now - last) * float(self.speed.value)
+                t = self._t_s + (now - last) * float(self.speed.value)
                 if t >= self.timeline.duration_s:
                     t = self.timeline.duration_s
                     self._playing.clear()

@@ -74,6 +74,12 @@ def test_a_recorded_helix_replays_where_it_was(helix_recording: list[Path]) -> N
         if s.mode in ("holding", "running")
     )
     assert gap < 0.01
+    # From the first controlled state on (before it the estimate is q = 0).
+    live_s = next(
+        float(t)
+        for t, s in zip(timeline.t_s, timeline.states, strict=True)
+        if s.mode in ("holding", "running")
+    )
     replay = Replay(timeline, description, port=free_port())
     replay.start()
     try:
@@ -83,7 +89,7 @@ def test_a_recorded_helix_replays_where_it_was(helix_recording: list[Path]) -> N
             async with BrowserClient(replay.port) as browser:
                 await browser.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
                 slider = await browser.gui_uuid("Time [s]")
-                for t_s in np.linspace(2.0, timeline.duration_s - 1.0, 8):
+                for t_s in np.linspace(live_s + 1.0, timeline.duration_s - 1.0, 8):
                     await browser.send(vm.GuiUpdateMessage(slider, {"value": float(t_s)}))
                     deadline = time.monotonic() + 10
                     while replay.shown_index != timeline.index_at(float(t_s)):
@@ -113,3 +119,46 @@ def test_a_recorded_helix_replays_where_it_was(helix_recording: list[Path]) -> N
     # The tip moved along the helix: the shown positions are not all one point.
     spread = np.ptp(np.array([d for _, d, _ in shown]), axis=0).max()
     assert spread > 0.02
+
+
+@pytest.mark.system
+@pytest.mark.timeout(600)
+def test_play_pause_and_speed(helix_recording: list[Path]) -> None:
+    """Play at 2× advances the shown time at twice the wall clock (as measured beside it, on
+    whatever machine this runs), 0.25× at a quarter; Play again pauses it where it is."""
+    timeline = load_timeline(helix_recording)
+    replay = Replay(timeline, load_description(), port=free_port())
+    replay.start()
+    try:
+
+        async def scenario() -> dict[str, float]:
+            rates = {}
+            async with BrowserClient(replay.port) as browser:
+                await browser.wait_for(lambda m: m["type"] == "ReplayDoneMessage")
+                speed = await browser.gui_uuid("Speed")
+                for value in ("2", "0.25"):
+                    await browser.send(vm.GuiUpdateMessage(speed, {"value": value}))
+                    await asyncio.sleep(0.2)
+                    t0, w0 = replay.shown_s, time.monotonic()
+                    await browser.click("Play / pause")
+                    deadline = time.monotonic() + 10
+                    while not replay.playing:
+                        assert time.monotonic() < deadline, "Play did not start"
+                        await asyncio.sleep(0.02)
+                    await asyncio.sleep(2.0)
+                    await browser.click("Play / pause")
+                    while replay.playing:
+                        assert time.monotonic() < deadline, "Play / pause did not pause"
+                        await asyncio.sleep(0.02)
+                    rates[value] = (replay.shown_s - t0) / (time.monotonic() - w0)
+                    paused = replay.shown_s
+                    await asyncio.sleep(0.5)
+                    assert replay.shown_s == paused  # paused: it stays
+            return rates
+
+        rates = asyncio.run(scenario())
+    finally:
+        replay.stop()
+    print(f"\nplayback rate at 2×: {rates['2']:.2f}, at 0.25×: {rates['0.25']:.3f}")
+    assert 1.5 < rates["2"] < 2.1
+    assert 0.15 < rates["0.25"] < 0.26
