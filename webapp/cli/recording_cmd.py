@@ -61,20 +61,20 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from webapp.core.recording_recovery import is_complete, recover, unfinished
+    from webapp.core.recording_recovery import RecordingBusyError, is_complete, recover
 
     failed = 0
     for path in _existing(args.file):
         if is_complete(path):
             print(f"{path.name}: complete already")
             continue
-        if not unfinished(path):
-            stderr(f"sopra: error: {path.name} is being written by a running process; not touched")
-            failed += 1
-            continue
         try:
             done = recover(path)
-        except (OSError, ValueError) as exc:
+        except RecordingBusyError as exc:
+            stderr(f"sopra: error: {exc}; not touched")
+            failed += 1
+            continue
+        except Exception as exc:  # a file this cannot read: say so, go on with the others
             stderr(f"sopra: error: {path.name}: {exc}")
             failed += 1
             continue

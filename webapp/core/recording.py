@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import contextvars
+import fcntl
 import itertools
 import json
 import logging
@@ -166,6 +167,9 @@ class _File:
     def __init__(self, path: Path, metadata: dict[str, str]) -> None:
         self.path = path
         self.stream: IO[bytes] = open(path, "xb")  # noqa: SIM115 (closed in `close`)
+        # Held while the file is written (the OS drops it when the process dies, kill -9
+        # too): crash recovery leaves a locked file alone (webapp/core/recording_recovery.py).
+        fcntl.flock(self.stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         self.writer = Writer(self.stream, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="sopra-teleop")
         self.writer.add_metadata("sopra", metadata)
@@ -177,6 +181,7 @@ class _File:
             self.channel_ids[channel] = self.writer.register_channel(
                 topic_of(channel, robot), "json", schema_id
             )
+        self.stream.flush()  # header and metadata on disk at once, not after the first second
         self.opened_s = time.monotonic()
 
     def size(self) -> int:

@@ -5,22 +5,24 @@ seeking MCAP readers (the `mcap` library's `make_reader`, Foxglove) refuse it. `
 reads such a file front to back up to its last complete chunk and writes the same records
 (header, metadata, schemas, channels, messages in file order) into a complete, indexed MCAP
 (summary, chunk and message indexes, statistics) that replaces it; a chunk the crash cut in
-half is lost, as it was already. A file whose writer is still running (its `sopra` metadata
-names a live process) is left alone. `sopra serve` recovers its data directory's
+half is lost, as it was already. A file whose writer is still running is left alone: the
+`Recorder` holds an exclusive `flock` on the file it writes (the OS releases it when the
+process dies, `kill -9` too), and recovery works only on a file it can lock itself, holding
+the lock until the rewrite has replaced it. `sopra serve` recovers its data directory's
 recordings at start-up (webapp/serve.py); `sopra recording list|info|recover` does it by
 hand.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
-import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -61,46 +63,37 @@ def _records(path: Path) -> Iterator[McapRecord]:
                 yield next(records)
             except StopIteration:
                 return
-            except (McapError, struct.error, ValueError, EOFError):  # cut short here
+            except Exception:  # cut short or corrupt here (McapError, zstd, struct, …)
                 return
 
 
-def writer_pid(path: Path | str) -> int | None:
-    """The pid the `sopra` metadata of a recording names (the process that wrote it)."""
-    for record in _records(Path(path)):
-        if isinstance(record, Metadata) and record.name == "sopra":
-            pid = record.metadata.get("pid", "")
-            return int(pid) if pid.isdigit() else None
-        if isinstance(record, Message):  # metadata comes first; this file has none
-            return None
-    return None
+class RecordingBusyError(RuntimeError):
+    """The recording is locked: a running process is writing it (or recovering it)."""
 
 
-def _alive(pid: int) -> bool:
-    """The process exists and has not exited (on Linux a zombie, dead but not yet reaped by
-    its parent, counts as gone)."""
+@contextlib.contextmanager
+def _exclusive(path: Path) -> Iterator[None]:
+    """Hold the recording's lock for the block; RecordingBusyError if someone holds it."""
+    with open(path, "rb") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RecordingBusyError(f"{path.name} is being written by a running process") from None
+        yield
+
+
+def being_written(path: Path | str) -> bool:
+    """Whether a process holds the recording's lock (writing it, or recovering it)."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-    except OSError:  # no /proc here
-        pass
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
+        with _exclusive(Path(path)):
+            return False
+    except RecordingBusyError:
         return True
-    return True
 
 
 def unfinished(path: Path | str) -> bool:
-    """An incomplete file whose writer is gone (a live writer's file is incomplete too)."""
-    if is_complete(path):
-        return False
-    pid = writer_pid(path)
-    return pid is None or pid == os.getpid() or not _alive(pid)
+    """An incomplete file nobody is writing (a live writer's file is incomplete too)."""
+    return not is_complete(path) and not being_written(path)
 
 
 def recover(path: Path | str) -> Recovery:
@@ -108,9 +101,33 @@ def recover(path: Path | str) -> Recovery:
     crash during recovery leaves the original). A file cut before its header reached the
     disk (opened just before the crash) becomes an empty, valid MCAP."""
     path = Path(path)
+    with _exclusive(path):
+        return _rewrite(path)
+
+
+def _rewrite(path: Path) -> Recovery:
     t0 = time.perf_counter()
     before = path.stat().st_size
     tmp = path.with_name(path.name + RECOVERING_SUFFIX)
+    try:
+        messages = _copy_records(path, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_directory(path.parent)
+    return Recovery(path, messages, time.perf_counter() - t0, before, path.stat().st_size)
+
+
+def _fsync_directory(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _copy_records(path: Path, tmp: Path) -> int:
+    """Write `path`'s readable records into a complete MCAP at `tmp`; messages written."""
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}
     messages = 0
@@ -151,8 +168,7 @@ def recover(path: Path | str) -> Recovery:
         writer.finish()
         out.flush()
         os.fsync(out.fileno())
-    os.replace(tmp, path)
-    return Recovery(path, messages, time.perf_counter() - t0, before, path.stat().st_size)
+    return messages
 
 
 def recover_directory(directory: Path | str) -> list[Recovery | tuple[Path, str]]:
@@ -163,13 +179,23 @@ def recover_directory(directory: Path | str) -> list[Recovery | tuple[Path, str]
     if not directory.is_dir():
         return []
     for leftover in directory.glob(f"sopra-*.mcap{RECOVERING_SUFFIX}"):
-        leftover.unlink(missing_ok=True)
+        original = leftover.with_name(leftover.name.removesuffix(RECOVERING_SUFFIX))
+        try:
+            if not original.exists():
+                leftover.unlink(missing_ok=True)
+                continue
+            with _exclusive(original):  # not while another process recovers it
+                leftover.unlink(missing_ok=True)
+        except (RecordingBusyError, OSError):
+            continue
     out: list[Recovery | tuple[Path, str]] = []
     for path in sorted(directory.glob("sopra-*.mcap")):
         try:
-            if unfinished(path):
+            if not is_complete(path):
                 out.append(recover(path))
-        except (OSError, ValueError) as exc:
+        except RecordingBusyError:
+            continue  # a running process writes it
+        except Exception as exc:  # one bad file must not stop the others, nor sopra serve
             out.append((path, f"{type(exc).__name__}: {exc}"))
     return out
 
@@ -180,8 +206,7 @@ def summarize(path: Path | str) -> dict[str, Any]:
     an unfinished one is read front to back."""
     path = Path(path)
     complete = is_complete(path)
-    pid = writer_pid(path)
-    writing = not complete and pid is not None and pid != os.getpid() and _alive(pid)
+    writing = not complete and being_written(path)
     counts: dict[str, int] = {}
     metadata: dict[str, str] = {}
     start_ns = end_ns = None

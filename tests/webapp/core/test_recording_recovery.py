@@ -109,12 +109,14 @@ def test_a_killed_recording_opens_in_a_seeking_reader_after_recovery(tmp_path: P
 
 
 def test_a_recording_being_written_is_left_alone(tmp_path: Path) -> None:
-    """While its writer lives, an open recording is incomplete but not unfinished: neither
-    `recover_directory` nor `sopra recording recover` touches it."""
+    """While its writer lives, an open recording is incomplete but not unfinished, from the
+    moment it is opened (before its first flush too): neither `recover_directory` nor
+    `sopra recording recover` touches it."""
     proc = start_writer(tmp_path, 60.0)
     try:
+        (path,) = recording_files(tmp_path)  # at once: the writer has just opened it
+        assert not unfinished(path) and recover_directory(tmp_path) == []
         time.sleep(1.0)
-        (path,) = recording_files(tmp_path)
         size = path.stat().st_size
         assert not is_complete(path) and not unfinished(path)
         assert summarize(path)["state"] == "being written"
@@ -137,16 +139,39 @@ def test_a_recording_being_written_is_left_alone(tmp_path: Path) -> None:
 
 
 def test_an_empty_file_and_a_cut_recovery_are_handled(tmp_path: Path) -> None:
-    """A file opened just before the crash (no header on disk) becomes an empty valid MCAP;
-    the leftover of a recovery that was itself interrupted is removed, its original kept."""
+    """A file cut before its header reached the disk becomes an empty valid MCAP; the
+    leftover of a recovery that was itself interrupted is removed and its original kept."""
     empty = tmp_path / "sopra-20260101T000000.000Z.mcap"
     empty.write_bytes(b"")
-    leftover = tmp_path / f"sopra-20260101T000001.000Z.mcap{RECOVERING_SUFFIX}"
+    (original,) = crashed_recording(tmp_path / "cut", 1.0)
+    original = original.rename(tmp_path / original.name)
+    before = original.read_bytes()
+    leftover = tmp_path / f"{original.name}{RECOVERING_SUFFIX}"
     leftover.write_bytes(b"half a rewrite")
-    (done,) = recover_directory(tmp_path)
-    assert isinstance(done, Recovery) and done.messages == 0
-    assert seeking_count(empty) == 0 and is_complete(empty)
+    done = recover_directory(tmp_path)
     assert not leftover.exists()
+    assert [d.path for d in done if isinstance(d, Recovery)] == [empty, original]
+    assert seeking_count(empty) == 0 and is_complete(empty)
+    assert seeking_count(original) == sum(1 for _ in read_recording_bytes(before, tmp_path))
+
+
+def read_recording_bytes(data: bytes, tmp: Path) -> list[object]:
+    copy = tmp / "copy.bin"
+    copy.write_bytes(data)
+    return list(read_recording(copy))
+
+
+def test_a_corrupt_chunk_is_the_end_of_the_readable_data(tmp_path: Path) -> None:
+    """Garbage over the middle of a cut file (a power loss): recovery keeps what precedes it,
+    the file opens in the seeking reader, and nothing raises (sopra serve starts)."""
+    (path,) = crashed_recording(tmp_path, 2.0)
+    size = path.stat().st_size
+    with open(path, "r+b") as f:
+        f.seek(size // 2)
+        f.write(bytes(range(256)) * 4)
+    done = recover_directory(tmp_path)
+    assert len(done) == 1 and isinstance(done[0], Recovery), done
+    assert 0 < seeking_count(path) == done[0].messages
 
 
 def test_recover_keeps_the_files_metadata_schemas_and_clocks(tmp_path: Path) -> None:
