@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 import fcntl
+import ipaddress
+import re
 import socket
 import struct
 
 _SIOCGIFADDR = 0x8915
 WILDCARD_HOSTS = ("0.0.0.0", "::", "[::]", "")
+_HOSTNAME = re.compile(
+    r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*"
+)
 
 
 def interface_addresses() -> list[str]:
@@ -22,6 +27,28 @@ def interface_addresses() -> list[str]:
                 continue
             out.append(socket.inet_ntoa(packed[20:24]))
     return sorted(out, key=lambda a: a.startswith("127."))
+
+
+def machine_id() -> str:
+    """This machine's identity (systemd's /etc/machine-id, else the host name): tells a
+    browser whether another server runs on the machine it reached this one on."""
+    for path in ("/etc/machine-id", "/var/lib/dbus/machine-id"):
+        try:
+            with open(path) as f:
+                if value := f.read().strip():
+                    return value
+        except OSError:
+            continue
+    return socket.gethostname()
+
+
+def valid_host(host: str) -> bool:
+    """An IP address or a DNS host name (what another server may advertise as its host)."""
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return bool(_HOSTNAME.fullmatch(host)) and len(host) <= 253
 
 
 def reachable_hosts(host: str) -> list[str]:

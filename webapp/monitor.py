@@ -169,6 +169,8 @@ class RobotsMonitor:
         )
 
     def _on_token(self, sample: zenoh.Sample) -> None:
+        """On a Zenoh thread: note the token; the robot's subscriptions are declared by the
+        next `snapshot()` (Zenoh callbacks must not call Zenoh)."""
         key = str(sample.key_expr)
         robot = robot_of_key(key)
         if robot is None:
@@ -179,9 +181,9 @@ class RobotsMonitor:
                 tokens.add(key.rsplit("/", 1)[1])
             else:
                 tokens.discard(key.rsplit("/", 1)[1])
-        self._add(robot)
 
     def _add(self, robot: str) -> None:
+        """Watch `robot` (on the caller's thread, never a Zenoh callback's)."""
         with self.lock:
             if robot in self.monitors or self._session is None:
                 return
@@ -190,10 +192,19 @@ class RobotsMonitor:
             except ValueError:  # not a robot id this project would use
                 return
             self.monitors[robot] = monitor
-        monitor.start(self._session)
+            monitor.start(self._session)
+
+    def poll(self) -> None:
+        """Start watching the robots whose tokens appeared since the last call (call it
+        often from one thread: `snapshot()` does too)."""
+        with self.lock:
+            new = [robot for robot in self.live if robot not in self.monitors]
+        for robot in new:
+            self._add(robot)
 
     def snapshot(self) -> dict[str, Any]:
         """`{"robots": {id: {"alive": [...], **Monitor.snapshot()}}}`, ids sorted."""
+        self.poll()
         with self.lock:
             monitors = dict(self.monitors)
             live = {robot: sorted(tokens) for robot, tokens in self.live.items()}
@@ -211,11 +222,11 @@ class RobotsMonitor:
             self._watch = None
         with self.lock:
             monitors, self.monitors = list(self.monitors.values()), {}
+            session, self._session = self._session, None  # `_add` declares nothing now
         for monitor in monitors:
             monitor.close()
-        if self._session is not None:
-            self._session.close()
-            self._session = None
+        if session is not None:
+            session.close()
 
 
 def render_robots(snapshot: dict[str, Any], channel_names: list[str]) -> Any:

@@ -134,7 +134,9 @@ class SimPlant:
 
     # --- dynamics -------------------------------------------------------------------------
     def accelerations(self, q: Array, q_dot: Array, pressure_pa: Array) -> Array:
-        """q̈ of the plant at a state and applied channel pressures (no valve dynamics)."""
+        """q̈ of the plant at a state and applied channel pressures (no valve dynamics); for
+        the rod, the step's q̈ with stiffness and damping taken at the step's end (so it
+        depends on dt), which `step` integrates."""
         cfg = self.config
         B, h, J_tip, p_tip = self.arm.forward_terms(q, q_dot)
         if self.arm.implicit:

@@ -71,7 +71,9 @@ def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
             )
         for server in servers.values():
             server.wait_live()
-        session = open_session(ZenohSettings(connect=(router_endpoint,)))
+        # A client of the router: it gets what the router forwards, nothing straight from
+        # the servers.
+        session = open_session(ZenohSettings(mode="client", connect=(router_endpoint,)))
 
         def on_command(sample: zenoh.Sample) -> None:
             robot = str(sample.key_expr).split("/")[1]
@@ -118,7 +120,7 @@ def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
         assert by_robot["arm0"]["this"] and not by_robot["arm1"]["this"]
         assert by_robot["arm1"]["viewer_port"] == servers["arm1"].viser_port
         assert by_robot["arm1"]["api_port"] == servers["arm1"].api_port
-        assert by_robot["arm1"]["hosts"] == ["127.0.0.1"]
+        assert by_robot["arm1"]["hosts"] == ["127.0.0.1"] and by_robot["arm1"]["same_machine"]
 
         monitor = subprocess.run(
             [

@@ -97,6 +97,8 @@ class RobotPublic(BaseModel):
     robot: str
     this: bool
     """The robot of the server answering."""
+    same_machine: bool
+    """Its server runs on the machine of the server answering."""
     hosts: list[str]
     """Addresses its server's page and API listen on (every interface for a wildcard)."""
     viewer_port: int | None

@@ -39,13 +39,19 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     deadline = None if args.seconds is None else time.monotonic() + args.seconds
     try:
         if args.json:
-            # One JSON line per interval, the last at the deadline.
+            # One JSON line per interval, the last at the deadline; new robots are taken up
+            # every 0.1 s in between.
+            next_line = time.monotonic() + args.interval
             while not stop.is_set():
-                left = None if deadline is None else deadline - time.monotonic()
-                stop.wait(args.interval if left is None else max(0.0, min(args.interval, left)))
-                print(json.dumps(monitor.snapshot()), flush=True)
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
+                now = time.monotonic()
+                due = next_line if deadline is None else min(next_line, deadline)
+                if now >= due:
+                    print(json.dumps(monitor.snapshot()), flush=True)
+                    next_line += args.interval
+                    if deadline is not None and now >= deadline:
+                        break
+                monitor.poll()
+                stop.wait(min(0.1, max(0.0, due - now)))
             return 0
         from rich.live import Live
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import math
 import threading
 import time
 from collections import deque
@@ -32,7 +33,7 @@ from control.description import RobotDescription
 from control.estimator import Estimator
 from control.model import Robot, channel_names
 from control.reach import Reach, solve_reach
-from hw.addresses import reachable_hosts
+from hw.addresses import machine_id, reachable_hosts
 from hw.keys import DEFAULT_ROBOT, Keys, validate_robot_id
 from hw.link import Link
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState
@@ -58,6 +59,10 @@ BRIDGE_SETS: tuple[tuple[str, ...], ...] = (
 )
 """What `sopra serve --bridges` may start: the simulator, the hardware emulator with both real
 bridges, the real bridges (both or one), or nothing (bridges started elsewhere)."""
+
+
+ROBOTS_CACHE_S = 2.0
+"""`Runtime.robots` asks the network at most this often [s] (each ask takes up to 1 s)."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +169,8 @@ class Runtime:
         self.recorder = Recorder()
         """Records commands, wire traffic and events (idle until the composition root
         starts it)."""
+        self._robots_lock = asyncio.Lock()
+        self._robots_cache: tuple[float, dict[str, dict[str, Any]]] = (-math.inf, {})
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -279,6 +286,7 @@ class Runtime:
         """How other machines reach this server's page and API (`sopra/<robot>/info`)."""
         s = self.settings
         return {
+            "machine": machine_id(),
             "hosts": reachable_hosts(s.host),
             "viewer_port": s.viser_port,
             "api_port": s.api_port,
@@ -286,11 +294,17 @@ class Runtime:
         }
 
     async def robots(self) -> dict[str, dict[str, Any]]:
-        """Every robot whose server is alive on the network, with its `reach_info`."""
+        """Every robot whose server is alive on the network, with its `reach_info`; asked
+        of the network at most every `ROBOTS_CACHE_S` (one request at a time)."""
         link = self.link
         if link is None or not link.is_open:
             return {}
-        return await asyncio.to_thread(link.robots)
+        async with self._robots_lock:
+            cached_at, cached = self._robots_cache
+            if time.monotonic() - cached_at > ROBOTS_CACHE_S:
+                cached = await asyncio.to_thread(link.robots)
+                self._robots_cache = (time.monotonic(), cached)
+            return cached
 
     def event(self, kind: str, detail: str, **data: Any) -> None:
         """Record and publish a `telemetry/events` message (on the main loop's thread)."""

@@ -34,6 +34,7 @@ class Log:
     """True tip position of the plant [m]."""
     pressure_pa: list[Array] = field(default_factory=list)
     q: list[Array] = field(default_factory=list)
+    """The plant's true configuration in PCC coordinates (the rod's: its segments' bends)."""
     saturated: list[bool] = field(default_factory=list)
 
     def errors_m(self) -> Array:
@@ -114,7 +115,7 @@ class Lockstep:
             log.reference_m.append(ref.position_m)
             log.tip_m.append(self.tip_m())
             log.pressure_pa.append(self.plant.setpoint_pa.copy())
-            log.q.append(self.plant.q.copy())
+            log.q.append(self.plant.pcc_q())
             log.saturated.append(saturated)
         return log
 

@@ -113,14 +113,21 @@ def test_under_gravity_the_rods_curvature_is_not_constant_and_payload_bends_it_m
     assert np.all(np.diff(gaps) > 0)  # the rod sags further below the PCC plant with payload
 
 
-def test_the_rod_plant_hangs_still_and_straight_when_vented(description: RobotDescription) -> None:
-    """Vented, default mismatch: the rod comes to rest straight (no spurious motion from its
-    many stiff joints), the stage at the bottom of its stroke, like the PCC plant."""
-    rod = settled(description, PlantConfig(arm_model="rod"), np.zeros(8))
+def test_the_rod_plant_comes_to_rest_straight_when_vented(description: RobotDescription) -> None:
+    """Vented, default mismatch, released from a random bent shape with every joint moving:
+    the rod's many stiff joints (integrated at 1 kHz) come to rest straight, the stage at the
+    bottom of its stroke, where the PCC plant rests."""
+    rod = SimPlant(description, PlantConfig(arm_model="rod"), Scene(table_z_m=-10.0))
+    rng = np.random.default_rng(3)
+    rod.q[1:] = rng.uniform(-0.08, 0.08, rod.q.size - 1)  # ~0.8 rad per segment at most
+    rod.q_dot[1:] = rng.uniform(-2.0, 2.0, rod.q.size - 1)
+    rod.command(np.zeros(8), False)
+    rod.step(SETTLE_STEPS)
     pcc = settled(description, PlantConfig(), np.zeros(8))
-    assert np.abs(rod.q_dot).max() < 1e-6
-    assert np.abs(rod.q[1:]).max() < 1e-6
-    np.testing.assert_allclose(rod.tip_position_m(), pcc.tip_position_m(), atol=1e-6)
+    # From 0.08 rad and 2 rad/s per joint to below 1e-4 in 4 s: damped, not exploding.
+    assert np.abs(rod.q_dot).max() < 1e-4
+    assert np.abs(rod.q[1:]).max() < 1e-4
+    np.testing.assert_allclose(rod.tip_position_m(), pcc.tip_position_m(), atol=1e-4)
     assert set(rod.body_poses()) == set(pcc.body_poses())
 
 

@@ -109,7 +109,7 @@ def test_robots_lists_this_server_with_how_to_reach_it(
     assert r.status_code == 200
     robots = {x["robot"]: x for x in r.json()["robots"]}
     me = robots[live.settings.robot]
-    assert me["this"] is True and me["token_required"] is False
+    assert me["this"] is True and me["same_machine"] is True and me["token_required"] is False
     assert (
         me["viewer_port"] == live.settings.viser_port and me["api_port"] == live.settings.api_port
     )
