@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from hw.keys import Keys, validate_robot_id
+from hw.keys import Keys, robot_of_key, validate_robot_id
 
 
 def test_default_robot_keys_match_design() -> None:
@@ -28,7 +28,7 @@ def test_robot_id_goes_into_every_key() -> None:
     """Another robot id changes the namespace of every key, so robots never cross-talk."""
     a, b = Keys("arm0"), Keys("lab-arm_2")
     names = [p for p in dir(Keys) if isinstance(getattr(Keys, p), property)]
-    assert len(names) == 11
+    assert len(names) == 12
     for name in names:
         assert getattr(b, name).startswith("sopra/lab-arm_2")
         assert getattr(a, name) != getattr(b, name)
@@ -55,3 +55,11 @@ def test_keys_are_frozen_and_hashable() -> None:
     with pytest.raises(dataclasses.FrozenInstanceError):
         k.robot = "arm2"  # type: ignore[misc]
     assert {k, Keys("arm1")} == {k}
+
+
+def test_the_robot_of_a_key() -> None:
+    """`robot_of_key` reads the robot id back out of any key of the namespace."""
+    keys = Keys("lab-arm_2")
+    assert robot_of_key(keys.alive_server) == "lab-arm_2"
+    assert robot_of_key(keys.info) == "lab-arm_2"
+    assert robot_of_key("other/arm0/x") is None and robot_of_key("sopra//x") is None

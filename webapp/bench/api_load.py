@@ -42,7 +42,9 @@ PACED_RPS = 1000.0
 """A steady request rate beside full load: misses are also measured with requests paced at it."""
 CONNECTIONS = 8
 """Concurrent keep-alive connections of the load generator."""
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 300.0
+"""A guard against a server that never gets ready, not a bound: its start-up (the arm held,
+both workspaces computed) took 10–20 s idle and over 60 s with two CPU hogs and other tests."""
 FLOOR_SLACK_S = 10.0
 """The floor process ticks this much longer than the three phases (start-ups, joins) [s]."""
 
