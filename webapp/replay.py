@@ -20,7 +20,6 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import viser
-import viser.uplot
 
 from control.description import RobotDescription
 from hw.frames import in_mount_frame
@@ -30,6 +29,7 @@ from webapp.core.recording import read_recording
 from webapp.core.runtime import SceneObjectInfo
 from webapp.viewer.arm_view import ArmView
 from webapp.viewer.objects_view import ObjectsView
+from webapp.viewer.panels import add_plots
 from webapp.viewer.stage import set_the_stage
 from webapp.viewer.traces import REFERENCE_RGB, TRACE_RGB, polyline_segments
 
@@ -166,29 +166,7 @@ class Replay:
         )
         self.play = gui.add_button("Play / pause")
         self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1")
-        x = np.zeros(2)
-        self.error_plot = gui.add_uplot(
-            (x, np.zeros(2)),
-            (
-                viser.uplot.Series(label="t [s]"),
-                viser.uplot.Series(label="tip error [cm]", stroke="#d62728", width=2),
-            ),
-            title="Tip error [cm]",
-            scales={"x": viser.uplot.Scale(time=False, auto=True)},
-            legend=viser.uplot.Legend(show=False),
-            aspect=2.0,
-        )
-        self.pressure_plot = gui.add_uplot(
-            (x, *[np.zeros(2) for _ in self.channel_names]),
-            (
-                viser.uplot.Series(label="t [s]"),
-                *[viser.uplot.Series(label=name, width=1.5) for name in self.channel_names],
-            ),
-            title="Pressures [bar]",
-            scales={"x": viser.uplot.Scale(time=False, auto=True)},
-            legend=viser.uplot.Legend(show=True),
-            aspect=1.4,
-        )
+        self.error_plot, self.pressure_plot = add_plots(gui, self.channel_names)
 
         @self.slider.on_update
         def _(_event: viser.GuiEvent) -> None:

@@ -38,6 +38,40 @@ class PanelActions(Protocol):
     def on_workspace(self, choice: str) -> None: ...
 
 
+def add_plots(
+    gui: viser.GuiApi, channel_names: Sequence[str]
+) -> tuple[viser.GuiUplotHandle, viser.GuiUplotHandle]:
+    """The tip-error plot [cm] and the pressures plot [bar], one series per channel (the
+    live view and `sopra replay` both show them)."""
+    x = np.zeros(2)
+    error_plot = gui.add_uplot(
+        (x, np.zeros(2)),
+        (
+            viser.uplot.Series(label="t [s]"),
+            viser.uplot.Series(label="tip error [cm]", stroke="#d62728", width=2),
+        ),
+        title="Tip error [cm]",
+        scales={"x": viser.uplot.Scale(time=False, auto=True)},
+        legend=viser.uplot.Legend(show=False),
+        aspect=2.0,
+    )
+    pressure_plot = gui.add_uplot(
+        (x, *[np.zeros(2) for _ in channel_names]),
+        (
+            viser.uplot.Series(label="t [s]"),
+            *[
+                viser.uplot.Series(label=name, stroke=colour, width=1.5)
+                for name, colour in zip(channel_names, PRESSURE_COLOURS, strict=False)
+            ],
+        ),
+        title="Pressures [bar]",
+        scales={"x": viser.uplot.Scale(time=False, auto=True)},
+        legend=viser.uplot.Legend(show=True),
+        aspect=1.4,
+    )
+    return error_plot, pressure_plot
+
+
 class Panels:
     """Widgets on one server's GUI."""
 
@@ -73,32 +107,7 @@ class Panels:
                 "Pick and place", hint="Pick the object; into a tape roll or back out"
             )
         with gui.add_folder("Plots"):
-            x = np.zeros(2)
-            self.error_plot = gui.add_uplot(
-                (x, np.zeros(2)),
-                (
-                    viser.uplot.Series(label="t [s]"),
-                    viser.uplot.Series(label="tip error [cm]", stroke="#d62728", width=2),
-                ),
-                title="Tip error [cm]",
-                scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                legend=viser.uplot.Legend(show=False),
-                aspect=2.0,
-            )
-            self.pressure_plot = gui.add_uplot(
-                (x, *[np.zeros(2) for _ in channel_names]),
-                (
-                    viser.uplot.Series(label="t [s]"),
-                    *[
-                        viser.uplot.Series(label=name, stroke=colour, width=1.5)
-                        for name, colour in zip(channel_names, PRESSURE_COLOURS, strict=False)
-                    ],
-                ),
-                title="Pressures [bar]",
-                scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                legend=viser.uplot.Legend(show=True),
-                aspect=1.4,
-            )
+            self.error_plot, self.pressure_plot = add_plots(gui, channel_names)
         self.n_channels = len(channel_names)
         self._wire()
 
