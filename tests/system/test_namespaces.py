@@ -17,6 +17,7 @@ import pytest
 from sopra_test_support import REPO
 
 from webapp.bench.netns import A_IP, B_A_IP, B_C_IP, Namespaces, unavailable
+from webapp.core.bridges import stop_children
 
 TOKEN = "lab-network-test-token"
 ROUTER = f"tcp/{B_A_IP}:7447"
@@ -150,13 +151,7 @@ def test_a_lab_of_three_machines_through_the_router(lab: Lab, tmp_path: Path) ->
             < 0.005
         )
     finally:
-        for proc in (serve, router):
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_children([router, serve])
 
 
 @pytest.mark.system
@@ -211,11 +206,4 @@ def test_bridges_on_another_machine_find_the_server_through_the_router(
         assert health.returncode == 0, health.stderr
         assert "'mode': 'holding'" in health.stdout and "'missing_bridges': []" in health.stdout
     finally:
-        for proc in (bridge, serve, router):
-            if proc is not None:
-                proc.terminate()
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        stop_children([p for p in (router, serve, bridge) if p is not None])

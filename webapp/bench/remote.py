@@ -26,6 +26,7 @@ import numpy as np
 
 from hw.keys import Keys
 from hw.session import ZenohSettings
+from webapp.core.bridges import free_port, stop_children
 
 ROBOT = "benchremote"
 RATE_HZ = 50.0
@@ -117,10 +118,10 @@ def bench_remote(seconds: float = 10.0) -> dict[str, Any]:
             def argv(n: str, args: list[str]) -> list[str]:
                 return [sys.executable, *args]
 
-        router_port = ROUTER_PORT if reason is None else _free_port()
-        direct_port = DIRECT_PORT if reason is None else _free_port()
+        router_port = ROUTER_PORT if reason is None else free_port()
+        direct_port = DIRECT_PORT if reason is None else free_port()
         procs: list[subprocess.Popen[bytes]] = []
-        stack.callback(_stop_all, procs)
+        stack.callback(stop_children, procs)
         listen = f"tcp/0.0.0.0:{router_port}" if reason is None else f"tcp/127.0.0.1:{router_port}"
         router = subprocess.Popen(
             argv("B", ["-m", "webapp.cli", "router", "--listen", listen]),
@@ -179,26 +180,6 @@ def bench_remote(seconds: float = 10.0) -> dict[str, Any]:
             out[name] = _figures(json.loads(stdout or b"[]"), skip)
     out["ratio_p99"] = out["through_router"]["p99"] / out["direct"]["p99"]
     return out
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
-    for proc in procs:
-        if proc.poll() is None:
-            proc.terminate()
-    for proc in procs:
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def main() -> None:
