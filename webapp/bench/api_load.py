@@ -36,6 +36,7 @@ from typing import Any
 import msgspec
 
 from webapp.bench.children import end_by_stdin
+from webapp.core.bridges import free_port
 
 VIEWER_CLIENTS = 4
 PACED_RPS = 1000.0
@@ -47,12 +48,6 @@ START_TIMEOUT_S = 300.0
 both workspaces computed) took 10–20 s idle and over 60 s with two CPU hogs and other tests."""
 FLOOR_SLACK_S = 10.0
 """The floor process ticks this much longer than the three phases (start-ups, joins) [s]."""
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def _get(
@@ -277,7 +272,7 @@ def served(
 ) -> Iterator[tuple[int, int, int, dict[str, float]]]:
     """`sopra serve` (simulated plant) on free ports, ready (arm held, workspace computed):
     yields (pid, API port, viewer port, start-up times of `_wait_live`); SIGTERM afterwards."""
-    api_port, viser_port, zenoh_port = _free_port(), _free_port(), _free_port()
+    api_port, viser_port, zenoh_port = free_port(), free_port(), free_port()
     cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", robot]
     cmd += ["--api-port", str(api_port), "--viser-port", str(viser_port)]
     cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}"]
@@ -300,7 +295,7 @@ def served(
 
 def _bare_load(document: bytes, seconds: float) -> dict[str, Any]:
     """The load generator for `seconds` against a bare FastAPI app returning `document`."""
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "webapp.bench.api_bare", str(port)],
         stdin=subprocess.PIPE,

@@ -32,7 +32,7 @@ from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
-from webapp.bench.zenoh_roundtrip import _free_port
+from webapp.core.bridges import free_port
 from webapp.core.control_loop import ControlLoop, next_tick_after
 from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import (
@@ -223,7 +223,7 @@ def covered_fraction(floor_ns: list[int], window_ns: int, span_ns: int) -> float
 
 async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool) -> dict[str, Any]:
     loop = asyncio.get_running_loop()
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys("benchloop")
     link = Link(ZenohSettings(listen=(endpoint,)), keys, robot.n_channels, loop)
     with spawning_at(enabled=realtime) as link_scheduling:  # as `sopra serve` opens it

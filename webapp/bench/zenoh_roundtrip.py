@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import queue
-import socket
 import subprocess
 import sys
 import threading
@@ -28,12 +27,7 @@ from hw.link import BridgeLink, Link
 from hw.messages import ValveCommand, ValveState
 from hw.session import ZenohSettings, open_session
 from webapp.bench.children import end_by_stdin
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from webapp.core.bridges import free_port
 
 
 def _bare_keys(keys: Keys) -> tuple[str, str]:
@@ -84,8 +78,8 @@ def run_echo(ours: str, bare: str, robot: str, n_channels: int) -> None:
 async def _measure(pings: int, n_channels: int, robot: str) -> dict[str, float]:
     loop = asyncio.get_running_loop()
     keys = Keys(robot)
-    ours_ep = f"tcp/127.0.0.1:{_free_port()}"
-    bare_ep = f"tcp/127.0.0.1:{_free_port()}"
+    ours_ep = f"tcp/127.0.0.1:{free_port()}"
+    bare_ep = f"tcp/127.0.0.1:{free_port()}"
     waiting: dict[str, asyncio.Future[int]] = {}
 
     def arrived(kind: str) -> None:
