@@ -49,6 +49,17 @@ def add_common(
     )
 
 
+def add_data_dir_flag(parser: argparse.ArgumentParser) -> None:
+    """--data-dir: where `sopra serve` keeps its recordings and task store."""
+    parser.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("sopra-data"),
+        metavar="DIR",
+        help="recordings and task store (default ./sopra-data)",
+    )
+
+
 def add_realtime_flag(parser: argparse.ArgumentParser, bridge: bool = False) -> None:
     """--no-realtime: of the control loop's thread, or (`bridge`) of a whole bridge process."""
     what, where = ("this bridge", " below the server's loop") if bridge else ("the loop", "")

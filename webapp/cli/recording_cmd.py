@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from webapp.cli.common import UsageError, add_common, stderr
+from webapp.cli.common import UsageError, add_common, add_data_dir_flag, stderr
 
 
 def _existing(paths: list[Path]) -> list[Path]:
@@ -97,13 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     recording_sub = recording.add_subparsers(dest="recording", metavar="ACTION", required=True)
     p = recording_sub.add_parser("list", help="the recordings of a data directory")
     add_common(p, json_output=True)
-    p.add_argument(
-        "--data-dir",
-        type=Path,
-        default=Path("sopra-data"),
-        metavar="DIR",
-        help="default ./sopra-data",
-    )
+    add_data_dir_flag(p)
     p.set_defaults(func=cmd_list)
     p = recording_sub.add_parser("info", help="channels, message counts, time span, metadata")
     add_common(p, json_output=True)

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
     UsageError,
     add_arm_model_flags,
     add_common,
+    add_data_dir_flag,
     add_realtime_flag,
     add_zenoh_flags,
     robot_keys,
@@ -122,11 +122,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="browser origin allowed to call the API cross-origin, e.g. https://lab.example:8443 "
         "(repeatable; none by default: no CORS headers)",
     )
-    p.add_argument(
-        "--data-dir",
-        type=Path,
-        default=Path("sopra-data"),
-        metavar="DIR",
-        help="recordings and task store (default ./sopra-data)",
-    )
+    add_data_dir_flag(p)
     p.set_defaults(func=cmd_serve)

@@ -91,11 +91,6 @@ def being_written(path: Path | str) -> bool:
         return True
 
 
-def unfinished(path: Path | str) -> bool:
-    """An incomplete file nobody is writing (a live writer's file is incomplete too)."""
-    return not is_complete(path) and not being_written(path)
-
-
 def recover(path: Path | str) -> Recovery:
     """Rewrite an unfinished recording as a complete, indexed MCAP in place (atomically: a
     crash during recovery leaves the original). A file cut before its header reached the

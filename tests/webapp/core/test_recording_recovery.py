@@ -22,7 +22,6 @@ from webapp.core.recording_recovery import (
     recover,
     recover_directory,
     summarize,
-    unfinished,
 )
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -83,7 +82,7 @@ def test_a_killed_recording_opens_in_a_seeking_reader_after_recovery(tmp_path: P
     assert len(files) >= 3
     linear = {p: [(m.channel, m.seq) for m in read_recording(p)] for p in files}
     cut = [p for p in files if not is_complete(p)]
-    assert cut == [files[-1]] and all(unfinished(p) for p in cut)
+    assert cut == [files[-1]] and all(summarize(p)["state"] == "unfinished" for p in cut)
     with pytest.raises(Exception):  # noqa: B017 (whatever the reader raises: it cannot open it)
         seeking_count(cut[0])
 
@@ -115,10 +114,10 @@ def test_a_recording_being_written_is_left_alone(tmp_path: Path) -> None:
     proc = start_writer(tmp_path, 60.0)
     try:
         (path,) = recording_files(tmp_path)  # at once: the writer has just opened it
-        assert not unfinished(path) and recover_directory(tmp_path) == []
+        assert summarize(path)["state"] == "being written" and recover_directory(tmp_path) == []
         time.sleep(1.0)
         size = path.stat().st_size
-        assert not is_complete(path) and not unfinished(path)
+        assert not is_complete(path) and summarize(path)["state"] == "being written"
         assert summarize(path)["state"] == "being written"
         assert recover_directory(tmp_path) == []
         cli = subprocess.run(
