@@ -51,10 +51,9 @@ class PccArm:
     implicit = False
     """Explicit stiffness and damping: the PCC chain's modes are slow against 1 kHz."""
 
-    def __init__(self, robot: Robot, config: PlantConfig) -> None:
+    def __init__(self, robot: Robot) -> None:
         self.robot = robot
         self.nq = robot.nq
-        self.A = _plant_actuation(robot, config)
         self.K = np.diag(robot.K).copy()
         self.D = np.diag(robot.D).copy()
 
@@ -63,6 +62,10 @@ class PccArm:
 
     def bends(self, q: Array) -> Array:
         return q
+
+    def forces_of(self, tau_pcc: Array) -> Array:
+        """Generalized forces of this arm from PCC ones (the same coordinates here)."""
+        return tau_pcc
 
     def tip_position(self, q: Array) -> Array:
         return self.robot.tip_pose(q)[:3, 3]
@@ -91,10 +94,9 @@ class SimPlant:
         self.arm: PccArm | RodArm
         if self.config.arm_model == "rod":
             self.arm = RodArm(true_description, self.config.rod_links)
-            self.A = self.arm.S @ _plant_actuation(self.robot, self.config)
         else:
-            self.arm = PccArm(self.robot, self.config)
-            self.A = self.arm.A
+            self.arm = PccArm(self.robot)
+        self.A = self.arm.forces_of(_plant_actuation(self.robot, self.config))
         self.K, self.D = self.arm.K, self.arm.D
         self.scene = scene if scene is not None else default_scene()
         self.limits_pa = self.robot.pressure_limits_pa.copy()
@@ -195,7 +197,7 @@ class SimPlant:
                 stiffening[1 + 2 * i] = -scale * tx
                 stiffening[2 + 2 * i] = -scale * ty
         if stiffening is not None:
-            tau += stiffening if isinstance(self.arm, PccArm) else self.arm.S @ stiffening
+            tau += self.arm.forces_of(stiffening)
 
     def _tip_force(self, p_tip: Array, v_tip: Array) -> Array | None:
         """Payload weight and table contact at the tip [N], or None when there is none."""

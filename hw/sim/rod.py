@@ -149,6 +149,10 @@ class RodArm:
         """Each segment's total bend, the PCC coordinates [q_p, θx1, θy1, …] it sums to."""
         return self.S.T @ q
 
+    def forces_of(self, tau_pcc: Array) -> Array:
+        """The joints' generalized forces of PCC ones [q_p force, segment moments]: S·τ."""
+        return self.S @ tau_pcc
+
     def forward_terms(self, q: Array, q_dot: Array) -> tuple[Array, Array, Array, Array]:
         """B (nq, nq), h = c + g (nq,), J_tip (3, nq) and p_world_tip (3,)."""
         model, data = self.model, self.data
