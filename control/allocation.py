@@ -21,6 +21,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from control.jit import jit
+
 Array = NDArray[np.float64]
 
 
@@ -46,10 +48,9 @@ class Allocator:
     def __init__(self, A: Array, limits_pa: Array) -> None:
         self.A = np.asarray(A, dtype=float)
         self.limits_pa = np.asarray(limits_pa, dtype=float)
-        self._limits = self.limits_pa.tolist()
         self.n_segments = (self.A.shape[0] - 1) // 2
-        self._pinv = []
-        self._null = []
+        self._pinv = np.zeros((self.n_segments, 3, 2))
+        self._null = np.zeros((self.n_segments, 3))
         for i in range(self.n_segments):
             block = self.A[1 + 2 * i : 3 + 2 * i, 3 * i : 3 * i + 3]
             _, _, vt = np.linalg.svd(block)
@@ -58,8 +59,8 @@ class Allocator:
                 raise ValueError(
                     f"segment {i + 1}: chambers cannot bend every way with pressure alone"
                 )
-            self._pinv.append(np.linalg.pinv(block).tolist())
-            self._null.append((n / n.sum()).tolist())
+            self._pinv[i] = np.linalg.pinv(block)
+            self._null[i] = n / n.sum()
         self.a_piston = float(self.A[0, -2])
         self.a_pam = float(self.A[0, -1])
         if not (self.a_piston > 0 > self.a_pam):
@@ -67,51 +68,75 @@ class Allocator:
 
     def allocate(self, tau: Array, pam_zero_force_pa: float) -> Allocation:
         """Pressures for the demand τ (nq,) given the PAMs' zero-force pressure p₀ [Pa]."""
-        p = [0.0] * self.A.shape[1]
-        cut = 0.0
-        saturated = False
-        t = tau.tolist()
-        for i in range(self.n_segments):
-            lim = self._limits[3 * i : 3 * i + 3]
-            tx, ty = t[1 + 2 * i], t[2 + 2 * i]
-            raw = [row[0] * tx + row[1] * ty for row in self._pinv[i]]
-            n = self._null[i]
-            # Lift until the lowest chamber is at 0 (n > 0, summing to 1).
-            lift = max(-r / nk for r, nk in zip(raw, n, strict=True))
-            # max(0, ·): the lifted lowest chamber is 0 only up to rounding.
-            p_seg = [max(0.0, r + lift * nk) for r, nk in zip(raw, n, strict=True)]
-            over = max(pk / lk for pk, lk in zip(p_seg, lim, strict=True))
-            if over > 1.0:
-                # Scaling keeps the lowest chamber at 0 and the bending direction.
-                p_seg = [min(pk / over, lk) for pk, lk in zip(p_seg, lim, strict=True)]
-                cut = max(cut, 1.0 - 1.0 / over)
-                saturated = True
-            p[3 * i : 3 * i + 3] = p_seg
-        tau_p = t[0]
-        p_pam = pam_zero_force_pa + tau_p / self.a_pam
-        if p_pam >= 0.0:
-            if p_pam > self._limits[-1]:
-                # The cut is a fraction of the force demand τ_p = a_pam (p_M − p₀), not of
-                # the pressure: the PAMs' offset p₀ makes the two differ.
-                unmet_p = self.a_pam * (p_pam - self._limits[-1])
-                cut = max(cut, _fraction(unmet_p, tau_p))
-                p_pam = self._limits[-1]
-                saturated = True
-            p[-1] = p_pam
-        else:
-            p_piston = (tau_p + self.a_pam * pam_zero_force_pa) / self.a_piston
-            if p_piston > self._limits[-2]:
-                unmet_p = self.a_piston * (p_piston - self._limits[-2])
-                cut = max(cut, _fraction(unmet_p, tau_p))
-                p_piston = self._limits[-2]
-                saturated = True
-            p[-2] = p_piston
-        pressure = np.array(p)
+        pressure = np.zeros(self.A.shape[1])
+        cut, saturated = _allocate(
+            np.asarray(tau, dtype=float),
+            float(pam_zero_force_pa),
+            self._pinv,
+            self._null,
+            self.limits_pa,
+            self.a_piston,
+            self.a_pam,
+            pressure,
+        )
         delivered = self.A @ pressure
         delivered[0] -= self.a_pam * pam_zero_force_pa  # minus e, the PAMs' elastic force
         return Allocation(pressure, delivered, tau - delivered, saturated, cut)
 
 
+@jit
+def _allocate(
+    tau: Array,
+    pam_zero_force_pa: float,
+    pinv: Array,
+    null: Array,
+    limits: Array,
+    a_piston: float,
+    a_pam: float,
+    p: Array,
+) -> tuple[float, bool]:
+    """Write the pressures for τ into the zeroed `p`; returns (cut fraction, saturated)."""
+    cut = 0.0
+    saturated = False
+    for i in range(pinv.shape[0]):
+        tx, ty = tau[1 + 2 * i], tau[2 + 2 * i]
+        raw = pinv[i, :, 0] * tx + pinv[i, :, 1] * ty
+        n = null[i]
+        # Lift until the lowest chamber is at 0 (n > 0, summing to 1).
+        lift = max(-raw[0] / n[0], -raw[1] / n[1], -raw[2] / n[2])
+        # max(0, ·): the lifted lowest chamber is 0 only up to rounding.
+        p_seg = np.maximum(0.0, raw + lift * n)
+        lim = limits[3 * i : 3 * i + 3]
+        over = max(p_seg[0] / lim[0], p_seg[1] / lim[1], p_seg[2] / lim[2])
+        if over > 1.0:
+            # Scaling keeps the lowest chamber at 0 and the bending direction.
+            p_seg = np.minimum(p_seg / over, lim)
+            cut = max(cut, 1.0 - 1.0 / over)
+            saturated = True
+        p[3 * i : 3 * i + 3] = p_seg
+    tau_p = tau[0]
+    p_pam = pam_zero_force_pa + tau_p / a_pam
+    if p_pam >= 0.0:
+        if p_pam > limits[-1]:
+            # The cut is a fraction of the force demand τ_p = a_pam (p_M − p₀), not of
+            # the pressure: the PAMs' offset p₀ makes the two differ.
+            unmet_p = a_pam * (p_pam - limits[-1])
+            cut = max(cut, _fraction(unmet_p, tau_p))
+            p_pam = limits[-1]
+            saturated = True
+        p[-1] = p_pam
+    else:
+        p_piston = (tau_p + a_pam * pam_zero_force_pa) / a_piston
+        if p_piston > limits[-2]:
+            unmet_p = a_piston * (p_piston - limits[-2])
+            cut = max(cut, _fraction(unmet_p, tau_p))
+            p_piston = limits[-2]
+            saturated = True
+        p[-2] = p_piston
+    return cut, saturated
+
+
+@jit
 def _fraction(unmet: float, demand: float) -> float:
     """|unmet| / |demand| in [0, 1]; 1 when the demand is (near) zero but still cut (the PAMs'
     offset p₀ alone above their limit) or the delivered force overshoots past zero."""

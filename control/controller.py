@@ -19,46 +19,134 @@ from numpy.typing import NDArray
 
 from control.allocation import Allocation, Allocator
 from control.estimator import AlphaBetaFilter
+from control.jit import jit
+from control.linalg import matvec
 from control.model import Robot
 
 Array = NDArray[np.float64]
 
 
-def smallest_eigenvalue_sym3(m: list[list[float]]) -> float:
+@jit
+def smallest_eigenvalue_sym3(m: Array) -> float:
     """Smallest eigenvalue of a symmetric 3×3 matrix (trigonometric closed form)."""
-    p1 = m[0][1] ** 2 + m[0][2] ** 2 + m[1][2] ** 2
-    tr = (m[0][0] + m[1][1] + m[2][2]) / 3.0
+    p1 = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2
+    tr = (m[0, 0] + m[1, 1] + m[2, 2]) / 3.0
     if p1 < 1e-30:
-        return min(m[0][0], m[1][1], m[2][2])
-    p2 = (m[0][0] - tr) ** 2 + (m[1][1] - tr) ** 2 + (m[2][2] - tr) ** 2 + 2.0 * p1
+        return min(m[0, 0], m[1, 1], m[2, 2])
+    p2 = (m[0, 0] - tr) ** 2 + (m[1, 1] - tr) ** 2 + (m[2, 2] - tr) ** 2 + 2.0 * p1
     p = math.sqrt(p2 / 6.0)
-    b = [[(m[i][j] - (tr if i == j else 0.0)) / p for j in range(3)] for i in range(3)]
+    b = (m - tr * np.eye(3)) / p
     det_b = (
-        b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
-        - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
-        + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0])
+        b[0, 0] * (b[1, 1] * b[2, 2] - b[1, 2] * b[2, 1])
+        - b[0, 1] * (b[1, 0] * b[2, 2] - b[1, 2] * b[2, 0])
+        + b[0, 2] * (b[1, 0] * b[2, 1] - b[1, 1] * b[2, 0])
     )
     phi = math.acos(min(1.0, max(-1.0, det_b / 2.0))) / 3.0
     return tr + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
 
 
-def inverse3(m: list[list[float]]) -> Array:
+@jit
+def inverse3(m: Array) -> Array:
     """Inverse of a regular 3×3 matrix by its adjugate, computed on the matrix scaled to a
     largest entry of 1 (inv(M) = inv(M/s)/s): entries near 1e-250 or 1e250 would under- or
     overflow the determinant, the cube of their size."""
-    s = max(abs(x) for row in m for x in row)
+    s = np.abs(m).max()
     if s == 0.0 or not math.isfinite(s):
         return np.full((3, 3), np.nan)
-    (a, b, c), (d, e, f), (g, h, i) = ([x / s for x in row] for row in m)
+    n = m / s
+    a, b, c = n[0, 0], n[0, 1], n[0, 2]
+    d, e, f = n[1, 0], n[1, 1], n[1, 2]
+    g, h, i = n[2, 0], n[2, 1], n[2, 2]
     A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
     det = a * A + b * B + c * C
-    return np.array(
-        [
-            [A, -(b * i - c * h), b * f - c * e],
-            [B, a * i - c * g, -(a * f - c * d)],
-            [C, -(a * h - b * g), a * e - b * d],
-        ]
-    ) / (det * s)
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = A, -(b * i - c * h), b * f - c * e
+    out[1, 0], out[1, 1], out[1, 2] = B, a * i - c * g, -(a * f - c * d)
+    out[2, 0], out[2, 1], out[2, 2] = C, -(a * h - b * g), a * e - b * d
+    return out / (det * s)
+
+
+@jit
+def damped_pinv(J: Array, singular_m: float, damping_m: float) -> Array:
+    """Jᵀ(JJᵀ + λ²I)⁻¹ for J (3, n), the SVD form V·σ/(σ² + λ²)·Uᵀ, with damping λ that
+    grows from 0 to `damping_m` as σ_min falls from `singular_m` to 0 [m]."""
+    n = J.shape[1]
+    M = np.zeros((3, 3))  # its eigenvalues are the squared singular values of J
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(n):
+                acc += J[r, k] * J[c, k]
+            M[r, c] = acc
+    s_min2 = max(smallest_eigenvalue_sym3(M), 0.0)
+    lam2 = 1e-12
+    if s_min2 < singular_m**2:
+        lam2 += damping_m**2 * (1.0 - s_min2 / singular_m**2)
+    for r in range(3):
+        M[r, r] += lam2
+    inv = inverse3(M)
+    out = np.zeros((n, 3))
+    for k in range(n):
+        for c in range(3):
+            acc = 0.0
+            for r in range(3):
+                acc += J[r, k] * inv[r, c]
+            out[k, c] = acc
+    return out
+
+
+@jit
+def _task_terms(
+    J: Array,
+    jdot_qdot: Array,
+    q: Array,
+    q_dot: Array,
+    x: Array,
+    x_ref: Array,
+    x_dot_ref: Array,
+    x_ddot_ff: Array,
+    integral: Array,
+    posture: Array,
+    kp: float,
+    kd: float,
+    ki: float,
+    max_error_m: float,
+    max_accel_m_s2: float,
+    null_kp: float,
+    null_kd: float,
+) -> tuple[Array, Array, float, Array]:
+    """The task-space side of a step: (bias = ẍ_ref − J̇q̇, nullspace acceleration, distance
+    to the target [m], the saturated error [m]).
+
+    ẍ_ref = ẍ_ff + kp·e_sat + kd·(ẋ_ref − Jq̇) + ki·∫e, bounded in norm by `max_accel_m_s2`;
+    e_sat is the error cut to `max_error_m`. The nullspace term pulls the bends toward the
+    posture and damps every joint; the prismatic joint is free in the nullspace.
+    """
+    err = x_ref - x
+    dist = math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2)
+    err_sat = err if dist <= max_error_m else err * (max_error_m / dist)
+    x_ddot = x_ddot_ff + kp * err_sat + kd * (x_dot_ref - matvec(J, q_dot)) + ki * integral
+    norm = math.sqrt(x_ddot[0] ** 2 + x_ddot[1] ** 2 + x_ddot[2] ** 2)
+    if norm > max_accel_m_s2:
+        x_ddot = x_ddot * (max_accel_m_s2 / norm)
+    null = -null_kp * (q - posture) - null_kd * q_dot
+    null[0] = -null_kd * q_dot[0]
+    return x_ddot - jdot_qdot, null, dist, err_sat
+
+
+@jit
+def _resolve(J: Array, bias: Array, null: Array, singular_m: float, damping_m: float) -> Array:
+    """q̈ = J⁺·bias + (I − J⁺J)·null with the damped pseudo-inverse J⁺ (`damped_pinv`)."""
+    Jp = damped_pinv(J, singular_m, damping_m)
+    return matvec(Jp, bias - matvec(J, null)) + null
+
+
+@jit
+def _inverse_dynamics(
+    B: Array, K: Array, D: Array, c: Array, g: Array, q: Array, q_dot: Array, q_ddot: Array
+) -> Array:
+    """τ = B q̈ + K q + D q̇ + c + g."""
+    return matvec(B, q_ddot) + matvec(K, q) + matvec(D, q_dot) + c + g
 
 
 @dataclass(frozen=True)
@@ -176,18 +264,8 @@ class Controller:
         self.unreachable = False
 
     def _pinv(self, J: Array) -> Array:
-        """Damped pseudo-inverse with damping that grows as σ_min falls below `singular_m`."""
-        g = self.gains
-        M = J @ J.T  # (3, 3); its eigenvalues are the squared singular values of J
-        s_min2 = max(smallest_eigenvalue_sym3(M.tolist()), 0.0)
-        lam2 = 1e-12
-        if s_min2 < g.singular_m**2:
-            lam2 += g.damping_m**2 * (1.0 - s_min2 / g.singular_m**2)
-        M[0, 0] += lam2
-        M[1, 1] += lam2
-        M[2, 2] += lam2
-        # Jᵀ(JJᵀ + λ²I)⁻¹, the same as the SVD form V·σ/(σ² + λ²)·Uᵀ.
-        return J.T @ inverse3(M.tolist())
+        """Damped pseudo-inverse (`damped_pinv`) with this controller's gains."""
+        return damped_pinv(J, self.gains.singular_m, self.gains.damping_m)
 
     def step(
         self,
@@ -205,37 +283,37 @@ class Controller:
         B, c, grav, K, D, _, _ = up.dynamics
         J = up.J_tip
         x = up.T_world_tip[:3, 3] if p_world_tip is None else np.asarray(p_world_tip, float)
-        x_dot = J @ q_dot
-        err = reference.position_m - x
-        dist = math.sqrt(float(err @ err))
-        err_sat = err if dist <= g.max_error_m else err * (g.max_error_m / dist)
-        x_ddot_ref = (
-            reference.acceleration_m_s2
-            + g.kp * err_sat
-            + g.kd * (reference.velocity_m_s - x_dot)
-            + g.ki * self._integral
+        bias, null, dist, err_sat = _task_terms(
+            J,
+            up.Jdot_qdot_tip,
+            q,
+            q_dot,
+            x,
+            reference.position_m,
+            reference.velocity_m_s,
+            reference.acceleration_m_s2,
+            self._integral,
+            self.posture,
+            g.kp,
+            g.kd,
+            g.ki,
+            g.max_error_m,
+            g.max_accel_m_s2,
+            g.null_kp,
+            g.null_kd,
         )
-        norm = math.sqrt(float(x_ddot_ref @ x_ddot_ref))
-        if norm > g.max_accel_m_s2:
-            x_ddot_ref *= g.max_accel_m_s2 / norm
-        bias = x_ddot_ref - up.Jdot_qdot_tip
-        null = -g.null_kp * (q - self.posture) - g.null_kd * q_dot
-        null[0] = -g.null_kd * q_dot[0]  # the prismatic joint is free in the nullspace
         q_ddot = np.zeros(robot.nq)
         if self.prismatic_enabled:
-            Jp = self._pinv(J)
-            q_ddot = Jp @ bias + null - Jp @ (J @ null)
+            q_ddot = _resolve(J, bias, null, g.singular_m, g.damping_m)
             stop = self._prismatic_stop(float(q[0]), float(q_ddot[0]))
         if not self.prismatic_enabled or stop is not None:
             # Locked, or at an end stop and asked to go beyond it: hold the joint (at the
             # stop) and do the task with the arm alone.
             hold = self.q_p_lock_m if not self.prismatic_enabled else stop
             q_ddot[0] = g.prismatic_kp * (hold - q[0]) - g.prismatic_kd * q_dot[0]
-            Ja = J[:, 1:]
-            Jp = self._pinv(Ja)
-            null_a = null[1:]
-            q_ddot[1:] = Jp @ (bias - J[:, 0] * q_ddot[0]) + null_a - Jp @ (Ja @ null_a)
-        tau = B @ q_ddot + K @ q + D @ q_dot + c + grav
+            arm_bias = bias - J[:, 0] * q_ddot[0]
+            q_ddot[1:] = _resolve(J[:, 1:], arm_bias, null[1:], g.singular_m, g.damping_m)
+        tau = _inverse_dynamics(B, K, D, c, grav, q, q_dot, q_ddot)
         p0 = self._pam_zero_force_pa(float(q[0]), float(q_dot[0]), dt_s)
         alloc = self.allocator.allocate(tau, p0)
         self._pam_a = float(q_ddot[0])

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from control.chain_map import ChainMap, ChainState
 from control.description import RobotDescription, load_description
+from control.jit import jit
 from control.kinematics import body_transforms, tip_positions
 from control.pam import PamModel
 from control.urdf import robot_urdf, section_joint_names
@@ -80,6 +81,45 @@ def actuation_matrix(description: RobotDescription) -> Array:
     A[0, -2] = description.prismatic.piston_area_m2
     A[0, -1] = -description.prismatic.pam_force_per_pa_m2
     return A
+
+
+@jit
+def _pull_back(
+    M: Array,
+    nle: Array,
+    g: Array,
+    xi_ddot_bias: Array,
+    J_world: Array,
+    Jm: Array,
+    B: Array,
+    c: Array,
+    g_q: Array,
+    J_tip: Array,
+) -> None:
+    """Write B = Jmᵀ B_ξ Jm, c = Jmᵀ(nle − g_ξ + B_ξ J̇m q̇), g_q = Jmᵀ g_ξ and
+    J_tip = J_world[:3] Jm into the zeroed outputs (nle = c_ξ + g_ξ, Pinocchio's)."""
+    n_xi, nq = Jm.shape
+    MJ = np.zeros((n_xi, nq))
+    c_xi = np.empty(n_xi)
+    for r in range(n_xi):
+        acc = nle[r] - g[r]
+        for k in range(n_xi):
+            m = M[r, k]
+            acc += m * xi_ddot_bias[k]
+            for a in range(nq):
+                MJ[r, a] += m * Jm[k, a]
+        c_xi[r] = acc
+    for k in range(n_xi):
+        for a in range(nq):
+            jka = Jm[k, a]
+            if jka == 0.0:  # Jm has at most two nonzero columns per row
+                continue
+            for b in range(nq):
+                B[a, b] += jka * MJ[k, b]
+            c[a] += jka * c_xi[k]
+            g_q[a] += jka * g[k]
+            for r in range(3):
+                J_tip[r, a] += J_world[r, k] * jka
 
 
 class Robot:
@@ -148,24 +188,22 @@ class Robot:
         q = np.asarray(q, dtype=float)
         q_dot = np.asarray(q_dot, dtype=float)
         model, data = self.model, self.data
-        xi, xi_dot, Jm, Jm_dot = self.chain.evaluate(q, q_dot)
-        xi_ddot = Jm_dot @ q_dot  # chain acceleration when q̈ = 0
+        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate(q, q_dot)  # ξ̈ when q̈ = 0
         frame = self._tip_frame
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         # One pass for B_ξ, c_ξ + g_ξ, g_ξ and the joint Jacobians (the binding hands back
         # the full symmetric B_ξ), then kinematics again with ξ̈ = J̇m q̇ for the tip's J̇q̇.
         pin.computeAllTerms(model, data, xi, xi_dot)
-        M = data.M
-        g_xi = data.g
-        c_xi = data.nle - g_xi + M @ xi_ddot  # B_ξ J̇m q̇ + c_ξ
-        J_tip = pin.getFrameJacobian(model, data, frame, world)[:3] @ Jm
+        J_world = pin.getFrameJacobian(model, data, frame, world)
+        nq = self.nq
+        B, c, g, J_tip = np.zeros((nq, nq)), np.zeros(nq), np.zeros(nq), np.zeros((3, nq))
+        _pull_back(data.M, data.nle, data.g, xi_ddot, J_world, Jm, B, c, g, J_tip)
         pin.forwardKinematics(model, data, xi, xi_dot, xi_ddot)
         T_world_tip = pin.updateFramePlacement(model, data, frame).homogeneous
         jdot_qdot = pin.getFrameClassicalAcceleration(model, data, frame, world).linear
-        JmT = Jm.T
         e = np.zeros(self.nq)
         e[0] = self._a_pam * self.pam.zero_force_pressure_pa(float(q[0]), float(q_dot[0]))
-        dyn = Dynamics(JmT @ M @ Jm, JmT @ c_xi, JmT @ g_xi, self.K, self.D, self.A, e)
+        dyn = Dynamics(B, c, g, self.K, self.D, self.A, e)
         return ModelUpdate(dyn, T_world_tip, J_tip, np.array(jdot_qdot))
 
     def forward_terms(self, q: Array, q_dot: Array) -> tuple[Array, Array, Array, Array]:
@@ -174,16 +212,19 @@ class Robot:
         Skips the tip's J̇q̇ and the second kinematics pass of `update`.
         """
         model, data = self.model, self.data
-        xi, xi_dot, Jm, Jm_dot = self.chain.evaluate(q, q_dot)
+        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate(q, q_dot)
         # The WORLD convention also places the joints (data.oMi) and fills the world joint
         # Jacobians (data.J), so no computeJointJacobians pass is needed for J_tip.
         M = pin.crba(model, data, xi, pin.Convention.WORLD)
-        h_xi = pin.rnea(model, data, xi, xi_dot, Jm_dot @ q_dot)  # B_ξ J̇m q̇ + c_ξ + g_ξ
+        h_xi = pin.rnea(model, data, xi, xi_dot, xi_ddot)  # B_ξ J̇m q̇ + c_ξ + g_ξ
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        J_tip = pin.getFrameJacobian(model, data, self._tip_frame, world)[:3] @ Jm
+        J_world = pin.getFrameJacobian(model, data, self._tip_frame, world)
+        nq = self.nq
+        B, h, J_tip = np.zeros((nq, nq)), np.zeros(nq), np.zeros((3, nq))
+        zero = np.zeros(self.chain.n_xi)  # h_ξ holds every force already: no g, no bias
+        _pull_back(M, h_xi, zero, zero, J_world, Jm, B, h, np.zeros(nq), J_tip)
         p_tip = pin.updateFramePlacement(model, data, self._tip_frame).translation
-        JmT = Jm.T
-        return JmT @ M @ Jm, JmT @ h_xi, J_tip, np.array(p_tip)
+        return B, h, J_tip, np.array(p_tip)
 
     def potential_energy(self, q: Array) -> float:
         """Gravitational potential energy V(q) [J] (zero at the mount's height)."""

@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from control.jit import jit
+
 # Below this u = θ² the closed forms lose digits to cancellation; the series (7 terms)
 # are exact to double precision there.
 _SERIES_U = 0.1
@@ -45,6 +47,11 @@ def _horner(c: tuple[float, ...], u: float) -> float:
     return c[0] + u * (c[1] + u * (c[2] + u * (c[3] + u * (c[4] + u * (c[5] + u * c[6])))))
 
 
+# Compiled code calls the compiled twin; Python callers keep the plain function (a compiled
+# function called from Python costs more than this arithmetic).
+_compiled_horner = jit(_horner)
+
+
 def sinc_terms(u: float) -> tuple[float, float, float, float]:
     """(s, s', s'', k) at u = θ²: s = sin θ/θ, its u-derivatives, and k = cos θ."""
     if u < _SERIES_U:
@@ -67,18 +74,19 @@ def versine_terms(u: float) -> tuple[float, float, float, float]:
     return f, (0.5 * s - f) / u, g, (-s1 - g) / u
 
 
+@jit
 def rotation_terms(u: float) -> tuple[float, float, float, float, float, float, float, float]:
     """(s, s', s'', k, f, f', g, g') at u = θ² in one call (the chain map needs all)."""
     if u < _SERIES_U:
         return (
-            _horner(_S0, u),
-            _horner(_S1, u),
-            _horner(_S2, u),
+            _compiled_horner(_S0, u),
+            _compiled_horner(_S1, u),
+            _compiled_horner(_S2, u),
             math.cos(math.sqrt(u)),
-            _horner(_F0, u),
-            _horner(_F1, u),
-            _horner(_G0, u),
-            _horner(_G1, u),
+            _compiled_horner(_F0, u),
+            _compiled_horner(_F1, u),
+            _compiled_horner(_G0, u),
+            _compiled_horner(_G1, u),
         )
     rho = math.sqrt(u)
     s = math.sin(rho) / rho

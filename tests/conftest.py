@@ -48,3 +48,17 @@ def _zenoh_threads_as_sopra_serve_starts_them() -> Iterator[None]:
         session = open_session(ZenohSettings())
     yield
     session.close()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_math_cached() -> None:
+    """Compile the model's math (control/jit.py) once, before any test starts processes: the
+    first process after an install compiles and caches it, later ones load the cache, so
+    no server or bridge a test starts pays the compilation against its start-up time."""
+    import numpy as np
+
+    from control import load_robot
+
+    robot = load_robot()
+    robot.update(np.zeros(robot.nq), np.zeros(robot.nq))
+    robot.forward_terms(np.zeros(robot.nq), np.zeros(robot.nq))

@@ -128,3 +128,19 @@ def test_prismatic_row_is_identity(arm: Robot, rng: np.random.Generator) -> None
         np.testing.assert_array_equal(state.Jm[0], np.eye(arm.nq)[0])
         np.testing.assert_array_equal(state.Jm[1:, 0], 0.0)
         np.testing.assert_array_equal(state.Jm_dot[0], 0.0)
+
+
+def test_compiled_map_equals_its_python_source(arm: Robot, rng: np.random.Generator) -> None:
+    """The chain map runs compiled (control/jit.py); the same function run as Python gives
+    the same ξ, ξ̇, Jm, J̇m and J̇m·q̇ (to rounding of the math library), bends small and large."""
+    from control.chain_map import _evaluate
+
+    chain = arm.chain
+    for q in [*small_bend_qs(arm), *random_q(arm, rng, 20)]:
+        q_dot = rng.normal(0.0, 1.0, arm.nq)
+        ours = chain.evaluate(q, q_dot)
+        theirs = tuple(np.zeros_like(a) for a in ours)
+        _evaluate.py_func(q, q_dot, chain._lengths_m, chain._sections, *theirs)
+        for a, b in zip(ours, theirs, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(ours.xi_ddot_bias, ours.Jm_dot @ q_dot, rtol=1e-12, atol=1e-15)

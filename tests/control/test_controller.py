@@ -38,7 +38,7 @@ def test_smallest_eigenvalue_matches_numpy(a: list[float]) -> None:
     [[ε, 1, 2], [1, ε, 0], [2, 0, 0]], whose smallest eigenvalue is −√5, which the closed form
     and the general `eigvals` give."""
     M = _sym(a)
-    got = smallest_eigenvalue_sym3(M.tolist())
+    got = smallest_eigenvalue_sym3(M)
     symmetric = np.linalg.eigvalsh(M)
     general = float(np.linalg.eigvals(M).real.min())
     tol = 1e-7 * max(1.0, float(np.abs(symmetric).max()))
@@ -48,7 +48,7 @@ def test_smallest_eigenvalue_matches_numpy(a: list[float]) -> None:
 def test_smallest_eigenvalue_where_eigvalsh_is_off() -> None:
     """The CI example: tiny diagonal entries, smallest eigenvalue −√5."""
     e = 1.195604359225624e-143
-    M = [[e, 1.0, 2.0], [1.0, e, 0.0], [2.0, 0.0, 0.0]]
+    M = np.array([[e, 1.0, 2.0], [1.0, e, 0.0], [2.0, 0.0, 0.0]])
     assert smallest_eigenvalue_sym3(M) == pytest.approx(-math.sqrt(5.0), abs=1e-12)
 
 
@@ -66,7 +66,7 @@ def test_smallest_eigenvalue_where_eigvalsh_is_off() -> None:
 )
 def test_smallest_eigenvalue_special_cases(M: np.ndarray) -> None:
     """Diagonal, scalar, rank-one and nearly repeated matrices give numpy's answer."""
-    assert smallest_eigenvalue_sym3(M.tolist()) == pytest.approx(np.linalg.eigvalsh(M)[0], abs=1e-9)
+    assert smallest_eigenvalue_sym3(M) == pytest.approx(np.linalg.eigvalsh(M)[0], abs=1e-9)
 
 
 def test_smallest_eigenvalue_of_tip_jacobian_products(robot: Robot) -> None:
@@ -78,7 +78,7 @@ def test_smallest_eigenvalue_of_tip_jacobian_products(robot: Robot) -> None:
         for Jx in (J, J[:, 1:]):
             M = Jx @ Jx.T
             s_min = np.linalg.svd(Jx, compute_uv=False)[-1]
-            assert smallest_eigenvalue_sym3(M.tolist()) == pytest.approx(s_min**2, abs=1e-12)
+            assert smallest_eigenvalue_sym3(M) == pytest.approx(s_min**2, abs=1e-12)
 
 
 @settings(max_examples=500, deadline=None)
@@ -89,7 +89,7 @@ def test_inverse3_matches_numpy(a: list[float]) -> None:
     cond = np.linalg.cond(M)
     if not np.isfinite(cond) or cond > 1e6:
         return
-    inv = inverse3(M.tolist())
+    inv = inverse3(M)
     np.testing.assert_allclose(inv @ M, np.eye(3), atol=1e-9 * cond)
     np.testing.assert_allclose(inv, np.linalg.inv(M), atol=1e-9 * cond * np.abs(inv).max())
 
@@ -98,7 +98,7 @@ def test_inverse3_of_tiny_and_huge_entries() -> None:
     """A CI example, 1.6e-251 times the identity, and its 1e250 mirror: the determinant
     alone would underflow to 0 or overflow to inf; the scaled inverse is exact."""
     for scale in (1.5909518327989493e-251, 1e250):
-        np.testing.assert_allclose(inverse3((np.eye(3) * scale).tolist()), np.eye(3) / scale)
+        np.testing.assert_allclose(inverse3(np.eye(3) * scale), np.eye(3) / scale)
 
 
 # --- the controller on the model -------------------------------------------------------------

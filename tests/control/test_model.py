@@ -468,3 +468,22 @@ def test_forward_terms_equal_the_full_update(arm: Robot, rng: np.random.Generato
         np.testing.assert_allclose(h, full.dynamics.c + full.dynamics.g, atol=1e-10)
         np.testing.assert_allclose(J_tip, full.J_tip, atol=1e-12)
         np.testing.assert_allclose(p_tip, full.T_world_tip[:3, 3], atol=1e-12)
+
+
+def test_compiled_pull_back_equals_the_products(arm: Robot, rng: np.random.Generator) -> None:
+    """B = Jmᵀ B_ξ Jm, c = Jmᵀ(nle − g_ξ + B_ξ J̇m q̇), g = Jmᵀ g_ξ and J_tip = J[:3] Jm,
+    compiled (control/jit.py), equal numpy's products on random matrices of the arm's sizes
+    (Jm with the map's sparsity: each row on at most two columns)."""
+    from control.model import _pull_back
+
+    n_xi, nq = arm.chain.n_xi, arm.nq
+    for _ in range(5):
+        M, J_world = rng.normal(size=(n_xi, n_xi)), rng.normal(size=(6, n_xi))
+        nle, g, bias = rng.normal(size=(3, n_xi))
+        Jm = rng.normal(size=(n_xi, nq)) * (rng.random((n_xi, nq)) < 0.4)
+        B, c, g_q, J = np.zeros((nq, nq)), np.zeros(nq), np.zeros(nq), np.zeros((3, nq))
+        _pull_back(M, nle, g, bias, J_world, Jm, B, c, g_q, J)
+        np.testing.assert_allclose(B, Jm.T @ M @ Jm, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(c, Jm.T @ (nle - g + M @ bias), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(g_q, Jm.T @ g, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(J, J_world[:3] @ Jm, rtol=1e-12, atol=1e-12)

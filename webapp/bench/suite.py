@@ -38,10 +38,10 @@ def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[s
     frame, world = model.getFrameId("tip"), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
     def bare(i: int) -> None:
-        xi, xi_dot, _Jm, Jm_dot = chain[i]
+        xi, xi_dot, _, _, xi_ddot = chain[i]
         pin.computeAllTerms(model, data, xi, xi_dot)
         pin.getFrameJacobian(model, data, frame, world)
-        pin.forwardKinematics(model, data, xi, xi_dot, Jm_dot @ Qd[i])
+        pin.forwardKinematics(model, data, xi, xi_dot, xi_ddot)
         pin.updateFramePlacement(model, data, frame)
         pin.getFrameClassicalAcceleration(model, data, frame, world)
 

@@ -72,8 +72,9 @@ def circle_for(robot: Robot, q_p_lock_m: float, duration_s: float = DURATION_S) 
 def shaft_wrench(robot: Robot, q: Array, q_dot: Array, q_ddot: Array) -> tuple[Array, Array]:
     """Force [N] and moment about the stage origin [N·m] (world axes) that the shaft applies
     to the stage and everything below it, at a state and its acceleration (RNEA)."""
-    xi, xi_dot, Jm, Jm_dot = robot.chain_state(q, q_dot)
-    pin.rnea(robot.model, robot.data, xi, xi_dot, Jm @ q_ddot + Jm_dot @ q_dot)
+    chain = robot.chain_state(q, q_dot)
+    xi_ddot = chain.Jm @ q_ddot + chain.xi_ddot_bias
+    pin.rnea(robot.model, robot.data, chain.xi, chain.xi_dot, xi_ddot)
     f = robot.data.f[1]  # joint 1 = the prismatic joint; its frame is world-aligned
     return np.array(f.linear), np.array(f.angular)
 
