@@ -243,10 +243,11 @@ class Controller:
         self._best_error = math.inf
         self.unreachable = False
         # PAM actuation-mode tracking: stage extension and velocity, mode weight, and the
-        # prismatic acceleration the last command asked for.
+        # prismatic acceleration the last command asked for, the observer gains per step length.
         self._pam_x: float | None = None
         self._pam_v = 0.0
         self._pam_w = 0.0
+        self._observer: tuple[float, AlphaBetaFilter] | None = None
         self._pam_a = 0.0
 
     def set_prismatic(self, enabled: bool, q_p_m: float) -> None:
@@ -341,7 +342,7 @@ class Controller:
             self._pam_x, self._pam_v = q_p, q_p_dot
             self._pam_w = pam.contraction_weight(q_p_dot)
         else:
-            gains = AlphaBetaFilter.tuned(g.pam_observer_hz, 1.0 / dt_s)
+            gains = self._observer_gains(dt_s)
             self._pam_x = x_pred + gains.alpha * r
             self._pam_v = v_pred + gains.beta / dt_s * r
             target = pam.contraction_weight(self._pam_v)
@@ -350,6 +351,14 @@ class Controller:
         w = self._pam_w
         p_s = w * pam.contraction_pa(q_p) + (1.0 - w) * pam.relaxation_pa(q_p)
         return p_s - pam.weight_pressure_pa
+
+    def _observer_gains(self, dt_s: float) -> AlphaBetaFilter:
+        """The stage observer's gains at step `dt_s`, computed once per step length."""
+        cached = self._observer
+        if cached is None or cached[0] != dt_s:
+            gains = AlphaBetaFilter.tuned(self.gains.pam_observer_hz, 1.0 / dt_s)
+            cached = self._observer = (dt_s, gains)
+        return cached[1]
 
     def _prismatic_stop(self, q_p: float, q_p_ddot: float) -> float | None:
         """The end stop the prismatic joint is at and pushed beyond, else None [m]."""
@@ -369,8 +378,7 @@ class Controller:
             self._integral *= max(0.0, 1.0 - dt_s / g.integral_leak_s)
         else:
             lim = g.integral_limit_m_s
-            new = (self._integral + err * dt_s).tolist()
-            self._integral = np.array([min(lim, max(-lim, v)) for v in new])
+            self._integral = np.minimum(np.maximum(self._integral + err * dt_s, -lim), lim)
         # Stall detection: constrained (allocation saturated, or the prismatic joint held at
         # an end stop the task pushes beyond), not at the target, and no new best distance
         # (by 1 mm) for `stall_s`. Unconstrained steps without progress count down rather
