@@ -84,7 +84,16 @@ class Allocator:
         return Allocation(pressure, delivered, tau - delivered, saturated, cut)
 
 
-@jit
+@jit("f8(f8, f8)")
+def _fraction(unmet: float, demand: float) -> float:
+    """|unmet| / |demand| in [0, 1]; 1 when the demand is (near) zero but still cut (the PAMs'
+    offset p₀ alone above their limit) or the delivered force overshoots past zero."""
+    if abs(unmet) >= abs(demand):
+        return 1.0
+    return abs(unmet) / abs(demand)
+
+
+@jit("Tuple((f8, b1))(f8[:], f8, f8[:, :, :], f8[:, :], f8[:], f8, f8, f8[:])")
 def _allocate(
     tau: Array,
     pam_zero_force_pa: float,
@@ -134,12 +143,3 @@ def _allocate(
             saturated = True
         p[-2] = p_piston
     return cut, saturated
-
-
-@jit
-def _fraction(unmet: float, demand: float) -> float:
-    """|unmet| / |demand| in [0, 1]; 1 when the demand is (near) zero but still cut (the PAMs'
-    offset p₀ alone above their limit) or the delivered force overshoots past zero."""
-    if abs(unmet) >= abs(demand):
-        return 1.0
-    return abs(unmet) / abs(demand)

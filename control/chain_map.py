@@ -49,7 +49,7 @@ class ChainState(NamedTuple):
     """J̇m·q̇, shape (n_xi,): the chain's acceleration when q̈ = 0."""
 
 
-@jit
+@jit("void(f8[:], f8[:], f8[:], i8[:], f8[:], f8[:], f8[:, :], f8[:, :], f8[:])")
 def _evaluate(
     q: NDArray[np.float64],
     q_dot: NDArray[np.float64],

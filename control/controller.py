@@ -26,7 +26,7 @@ from control.model import Robot
 Array = NDArray[np.float64]
 
 
-@jit
+@jit("f8(f8[:, :])")
 def smallest_eigenvalue_sym3(m: Array) -> float:
     """Smallest eigenvalue of a symmetric 3×3 matrix (trigonometric closed form)."""
     p1 = m[0, 1] ** 2 + m[0, 2] ** 2 + m[1, 2] ** 2
@@ -45,7 +45,7 @@ def smallest_eigenvalue_sym3(m: Array) -> float:
     return tr + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
 
 
-@jit
+@jit("f8[:, :](f8[:, :])")
 def inverse3(m: Array) -> Array:
     """Inverse of a regular 3×3 matrix by its adjugate, computed on the matrix scaled to a
     largest entry of 1 (inv(M) = inv(M/s)/s): entries near 1e-250 or 1e250 would under- or
@@ -66,7 +66,7 @@ def inverse3(m: Array) -> Array:
     return out / (det * s)
 
 
-@jit
+@jit("f8[:, :](f8[:, :], f8, f8)")
 def damped_pinv(J: Array, singular_m: float, damping_m: float) -> Array:
     """Jᵀ(JJᵀ + λ²I)⁻¹ for J (3, n), the SVD form V·σ/(σ² + λ²)·Uᵀ, with damping λ that
     grows from 0 to `damping_m` as σ_min falls from `singular_m` to 0 [m]."""
@@ -95,7 +95,7 @@ def damped_pinv(J: Array, singular_m: float, damping_m: float) -> Array:
     return out
 
 
-@jit
+@jit("Tuple((f8[:], f8[:], f8, f8[:]))(f8[:, :], " + "f8[:], " * 9 + "f8, " * 6 + "f8)")
 def _task_terms(
     J: Array,
     jdot_qdot: Array,
@@ -134,14 +134,14 @@ def _task_terms(
     return x_ddot - jdot_qdot, null, dist, err_sat
 
 
-@jit
+@jit("f8[:](f8[:, :], f8[:], f8[:], f8, f8)")
 def _resolve(J: Array, bias: Array, null: Array, singular_m: float, damping_m: float) -> Array:
     """q̈ = J⁺·bias + (I − J⁺J)·null with the damped pseudo-inverse J⁺ (`damped_pinv`)."""
     Jp = damped_pinv(J, singular_m, damping_m)
     return matvec(Jp, bias - matvec(J, null)) + null
 
 
-@jit
+@jit("f8[:](f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:], f8[:], f8[:], f8[:])")
 def _inverse_dynamics(
     B: Array, K: Array, D: Array, c: Array, g: Array, q: Array, q_dot: Array, q_ddot: Array
 ) -> Array:

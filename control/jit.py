@@ -1,11 +1,15 @@
 """The compiler for the hot scalar math (numba, nopython mode).
 
-The chain map and the pull-back of Pinocchio's terms to q-space run several times per
-control step and per simulator step. Written as Python they cost 3–4× the Pinocchio calls
-they feed, most of it interpreter and numpy call overhead on 5- and 17-element arrays;
-compiled they cost about a tenth of those calls (docs/architecture.md, "Control loop").
-Compiled code is cached beside the module (`__pycache__`), so only the first process after
-an install or an edit compiles (seconds); later ones load it.
+The chain map, the pull-back of Pinocchio's terms to q-space and the controller's small
+linear algebra run several times per control step and per simulator step. Written as Python
+they cost several times the Pinocchio calls they feed, most of it interpreter and numpy call
+overhead on 3- to 17-element arrays; compiled, a fraction of them (docs/architecture.md,
+"Control loop").
+
+Each function is compiled for one explicit signature when its module is imported, with
+arrays of any layout (`f8[:]`): no call, whatever views it is given, ever compiles in a
+control period. The machine code is cached beside the module (`__pycache__`), so only the
+first import after an install or an edit compiles (seconds); later ones load it.
 """
 
 from __future__ import annotations
@@ -18,10 +22,14 @@ import numba
 F = TypeVar("F", bound=Callable[..., object])
 
 
-def jit(function: F) -> F:
-    """Compile `function` to machine code on its first call (types from that call).
+def jit(signature: str) -> Callable[[F], F]:
+    """Compile the decorated function now for `signature` (numba's notation, e.g.
+    ``"f8[:](f8[:, :], f8[:])"``), to machine code that releases the GIL while it runs.
 
-    nogil: compiled code releases the GIL, so a thread in it never holds up another.
-    No fastmath: results equal the Python expressions' to the last bit.
+    No fastmath: results equal the Python expressions' up to the math library's rounding.
     """
-    return numba.njit(cache=True, nogil=True)(function)  # type: ignore[no-any-return]
+
+    def compile_(function: F) -> F:
+        return numba.njit(signature, cache=True, nogil=True)(function)  # type: ignore[no-any-return]
+
+    return compile_

@@ -32,7 +32,7 @@ def solve(A: Array, b: Array) -> Array:
     return np.linalg.solve(A, b)  # singular or non-finite: numpy's own error or result
 
 
-@jit
+@jit("f8[:](f8[:, :], f8[:])")
 def matvec(A: Array, x: Array) -> Array:
     """A·x for compiled code (numba's `@` needs SciPy's BLAS; these are 3- to 17-vectors)."""
     out = np.zeros(A.shape[0])

@@ -83,7 +83,7 @@ def actuation_matrix(description: RobotDescription) -> Array:
     return A
 
 
-@jit
+@jit("void(f8[:, :], f8[:], f8[:], f8[:], f8[:, :], f8[:, :], f8[:, :], f8[:], f8[:], f8[:, :])")
 def _pull_back(
     M: Array,
     nle: Array,

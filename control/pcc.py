@@ -49,7 +49,7 @@ def _horner(c: tuple[float, ...], u: float) -> float:
 
 # Compiled code calls the compiled twin; Python callers keep the plain function (a compiled
 # function called from Python costs more than this arithmetic).
-_compiled_horner = jit(_horner)
+_compiled_horner = jit("f8(UniTuple(f8, 7), f8)")(_horner)
 
 
 def sinc_terms(u: float) -> tuple[float, float, float, float]:
@@ -74,7 +74,7 @@ def versine_terms(u: float) -> tuple[float, float, float, float]:
     return f, (0.5 * s - f) / u, g, (-s1 - g) / u
 
 
-@jit
+@jit("UniTuple(f8, 8)(f8)")
 def rotation_terms(u: float) -> tuple[float, float, float, float, float, float, float, float]:
     """(s, s', s'', k, f, f', g, g') at u = θ² in one call (the chain map needs all)."""
     if u < _SERIES_U:
