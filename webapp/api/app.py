@@ -112,6 +112,7 @@ def create_app(
     app.state.loop_summary = state.LoopSummaryCache()
     errors.install(app, MAX_BODY_BYTES)
     app.add_middleware(RecordRequests, recorder=runtime.recorder)
+    app.add_middleware(state.AnswerStateFirst, runtime=runtime, loop_summary=app.state.loop_summary)
     origins = list(runtime.settings.cors_origins)
     if origins:  # added last, so outermost: error responses carry the headers too
         app.add_middleware(

@@ -8,10 +8,12 @@ from typing import Annotated, Any
 
 import msgspec
 from fastapi import APIRouter, Depends, Request, Response
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from webapp.api.deps import ControlDep, RuntimeDep
 from webapp.api.schemas import StatePublic
 from webapp.core.control_loop import ControlLoop
+from webapp.core.runtime import Runtime
 
 router = APIRouter(tags=["state"])
 LOOP_SUMMARY_TTL_S = 0.5
@@ -51,14 +53,10 @@ async def get_loop_summary(request: Request) -> LoopSummaryCache:
     return request.app.state.loop_summary
 
 
-@router.get("/state", response_model=StatePublic)
-async def state(
-    runtime: RuntimeDep,
-    control: ControlDep,
-    loop_summary: Annotated[LoopSummaryCache, Depends(get_loop_summary)],
-) -> Response:
-    """Configuration, tip and target [m], pressures [Pa], mode, faults, ages [s], and `loop`:
-    the control loop's steps, misses and timing percentiles [µs] (at most 0.5 s old)."""
+async def state_document(
+    runtime: Runtime, control: ControlLoop, loop_summary: LoopSummaryCache
+) -> bytes:
+    """The JSON of `GET /api/state`, encoded once per new state or loop summary."""
     loop = await loop_summary.get(control)
     # The newest telemetry/state (≤ 20 ms old) unless a command came after it: then a fresh
     # one, so a client sees its own change. Sharing it keeps the control loop's lock and the
@@ -72,7 +70,49 @@ async def state(
         # Encoded here, not by FastAPI: validating the StatePublic it documents would double
         # this endpoint's cost (the fields are the same struct's).
         cache[:] = [current, loop, msgspec.json.encode(out)]
-    return Response(cache[2], media_type="application/json")
+    return cache[2]
+
+
+@router.get("/state", response_model=StatePublic)
+async def state(
+    runtime: RuntimeDep,
+    control: ControlDep,
+    loop_summary: Annotated[LoopSummaryCache, Depends(get_loop_summary)],
+) -> Response:
+    """Configuration, tip and target [m], pressures [Pa], mode, faults, ages [s], and `loop`:
+    the control loop's steps, misses and timing percentiles [µs] (at most 0.5 s old)."""
+    body = await state_document(runtime, control, loop_summary)
+    return Response(body, media_type="application/json")
+
+
+class AnswerStateFirst:
+    """ASGI middleware: `GET /api/state` answered before routing, dependencies and the other
+    middleware, with the route's document.
+
+    Monitors and scripts poll this endpoint; FastAPI's per-request machinery around it cost
+    about twice what the answer itself does. Everything else, and this path while the loop
+    is not running (503), goes on to the app; the route stays for the OpenAPI document.
+    """
+
+    def __init__(self, app: ASGIApp, runtime: Runtime, loop_summary: LoopSummaryCache) -> None:
+        self.app = app
+        self.runtime = runtime
+        self.loop_summary = loop_summary
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        control = self.runtime.control
+        if (
+            control is None
+            or scope["type"] != "http"
+            or scope["path"] != "/api/state"
+            or scope["method"] != "GET"
+        ):
+            await self.app(scope, receive, send)
+            return
+        body = await state_document(self.runtime, control, self.loop_summary)
+        headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
+        await send({"type": "http.response.start", "status": 200, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
 
 
 _encoded: list[Any] = [None, None, b""]

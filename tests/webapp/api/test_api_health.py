@@ -3,7 +3,9 @@ landing page, the OpenAPI document, and JSON errors for unknown routes and metho
 
 from __future__ import annotations
 
+import json
 import math
+from typing import Any
 
 import httpx
 from sopra_api_harness import LiveServer
@@ -60,6 +62,44 @@ def test_state_has_every_telemetry_field_and_loop_stats(http: httpx.Client) -> N
     # The served loop asked for real-time scheduling; the answer is shown either way.
     for key in ("scheduling", "link_scheduling"):
         assert loop[key].startswith(("SCHED_FIFO ", "SCHED_OTHER (SCHED_FIFO refused")), loop
+
+
+def test_state_is_answered_before_the_app_with_the_routes_document(live: LiveServer) -> None:
+    """`GET /api/state` is answered by `AnswerStateFirst` in front of FastAPI, with the
+    document the route builds for the same state; any other request goes on to the app."""
+    from webapp.api.state import AnswerStateFirst, state_document
+
+    runtime, cache = live.app.state.runtime, live.app.state.loop_summary
+    passed_on: list[str] = []
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        passed_on.append(scope["path"])
+
+    async def ask(path: str) -> tuple[list[dict[str, Any]], tuple[bytes, bytes]]:
+        """What the front sends, and the route's document just before and just after (the
+        control thread may publish a new state in between)."""
+        sent: list[dict[str, Any]] = []
+
+        async def send(message: dict[str, Any]) -> None:
+            sent.append(message)
+
+        front = AnswerStateFirst(app, runtime=runtime, loop_summary=cache)
+        before = await state_document(runtime, runtime.control, cache)
+        await front({"type": "http", "method": "GET", "path": path}, None, send)
+        return sent, (before, await state_document(runtime, runtime.control, cache))
+
+    sent, documents = live.run(ask("/api/state"))
+    assert passed_on == []
+    start, body = sent
+    assert body["body"] in documents
+    assert start["status"] == 200
+    assert dict(start["headers"]) == {
+        b"content-type": b"application/json",
+        b"content-length": str(len(body["body"])).encode(),
+    }
+    assert set(json.loads(body["body"])) >= STATE_FIELDS | {"loop"}
+    sent, _ = live.run(ask("/api/health"))
+    assert sent == [] and passed_on == ["/api/health"]
 
 
 def test_scene_lists_table_object_and_containers(http: httpx.Client) -> None:
