@@ -11,21 +11,42 @@ continuous.
 
 from __future__ import annotations
 
-import bisect
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
 
 from control.description import PrismaticDescription
+from control.jit import jit
+
+Array = NDArray[np.float64]
 
 
-def _interp(xs: tuple[float, ...], ys: tuple[float, ...], x: float) -> float:
+@jit("f8(f8[:], f8[:], f8)")
+def _interp(xs: Array, ys: Array, x: float) -> float:
     """Piecewise-linear interpolation, held constant outside [xs[0], xs[-1]]."""
     if x <= xs[0]:
         return ys[0]
     if x >= xs[-1]:
         return ys[-1]
-    i = bisect.bisect_right(xs, x)
+    i = np.searchsorted(xs, x, side="right")
     t = (x - xs[i - 1]) / (xs[i] - xs[i - 1])
     return ys[i - 1] + t * (ys[i] - ys[i - 1])
+
+
+@jit("f8(f8, f8, f8)")
+def _contraction_weight(lo: float, hi: float, v: float) -> float:
+    """1 at or below velocity lo, 0 at or above hi, linear between."""
+    return min(1.0, max(0.0, (hi - v) / (hi - lo)))
+
+
+@jit("f8(f8[:], f8[:], f8[:], f8, f8, f8, f8)")
+def _static_pressure(
+    xs: Array, contraction: Array, relaxation: Array, lo: float, hi: float, x: float, v: float
+) -> float:
+    """Eq. 2: the curves blended by the contraction weight of velocity v (thresholds lo, hi)."""
+    w = _contraction_weight(lo, hi, v)
+    return w * _interp(xs, contraction, x) + (1.0 - w) * _interp(xs, relaxation, x)
 
 
 @dataclass(frozen=True)
@@ -35,27 +56,35 @@ class PamModel:
     prismatic: PrismaticDescription
     nominal_weight_n: float
     """Weight the curves were measured with (stage + arm) [N]."""
+    _curves: tuple[Array, Array, Array] = field(init=False, repr=False, compare=False)
+    """Positions, contraction and relaxation pressures as arrays (for the compiled code)."""
+
+    def __post_init__(self) -> None:
+        p = self.prismatic
+        curves = (p.pam_curve_position_m, p.pam_contraction_pa, p.pam_relaxation_pa)
+        object.__setattr__(self, "_curves", tuple(np.array(c, dtype=float) for c in curves))
 
     def contraction_pa(self, q_p_m: float) -> float:
         """p_s,c(q_p): static pressure while contracting [Pa]."""
-        p = self.prismatic
-        return _interp(p.pam_curve_position_m, p.pam_contraction_pa, q_p_m)
+        xs, contraction, _ = self._curves
+        return _interp(xs, contraction, q_p_m)
 
     def relaxation_pa(self, q_p_m: float) -> float:
         """p_s,r(q_p): static pressure while relaxing [Pa]."""
-        p = self.prismatic
-        return _interp(p.pam_curve_position_m, p.pam_relaxation_pa, q_p_m)
+        xs, _, relaxation = self._curves
+        return _interp(xs, relaxation, q_p_m)
 
     def contraction_weight(self, q_p_dot_m_s: float) -> float:
         """Blend weight of the contraction curve in [0, 1] for a stage velocity [m/s]."""
         p = self.prismatic
         lo, hi = p.pam_contraction_threshold_m_s, p.pam_relaxation_threshold_m_s
-        return min(1.0, max(0.0, (hi - q_p_dot_m_s) / (hi - lo)))
+        return _contraction_weight(lo, hi, q_p_dot_m_s)
 
     def static_pressure_pa(self, q_p_m: float, q_p_dot_m_s: float) -> float:
         """p_s(q_p, q̇_p) of eq. 2 [Pa]."""
-        w = self.contraction_weight(q_p_dot_m_s)
-        return w * self.contraction_pa(q_p_m) + (1.0 - w) * self.relaxation_pa(q_p_m)
+        p = self.prismatic
+        lo, hi = p.pam_contraction_threshold_m_s, p.pam_relaxation_threshold_m_s
+        return _static_pressure(*self._curves, lo, hi, q_p_m, q_p_dot_m_s)
 
     @property
     def weight_pressure_pa(self) -> float:
