@@ -238,6 +238,7 @@ class Controller:
         if self.posture is None:
             self.posture = np.zeros(self.robot.nq)
             self.posture[0] = 0.5 * self.robot.description.prismatic.stroke_m
+        self.posture = np.asarray(self.posture, dtype=float)
         self._integral = np.zeros(3)
         self._stall_s = 0.0
         self._best_error = math.inf
@@ -280,6 +281,9 @@ class Controller:
         g = self.gains
         robot = self.robot
         stop: float | None = None
+        # Float arrays for the compiled terms (callers may hand lists or integer arrays).
+        q, q_dot = np.asarray(q, dtype=float), np.asarray(q_dot, dtype=float)
+        ref_p, ref_v, ref_a = (np.asarray(v, dtype=float) for v in reference)
         up = robot.update(q, q_dot)
         B, c, grav, K, D, _, _ = up.dynamics
         J = up.J_tip
@@ -290,9 +294,9 @@ class Controller:
             q,
             q_dot,
             x,
-            reference.position_m,
-            reference.velocity_m_s,
-            reference.acceleration_m_s2,
+            ref_p,
+            ref_v,
+            ref_a,
             self._integral,
             self.posture,
             g.kp,

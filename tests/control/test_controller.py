@@ -274,3 +274,17 @@ def test_pam_feedforward_follows_the_stage_without_the_velocity_lag(robot: Robot
     assert v_now < -0.01  # the stage now rises faster than the contraction threshold
     assert c._pam_v == pytest.approx(v_now, rel=1e-6)
     assert c._pam_w == 1.0  # contraction curve, though the reported velocity is 0
+
+
+def test_step_takes_lists_and_integer_arrays(robot: Robot) -> None:
+    """The compiled terms take float arrays; `step` converts what callers hand it (lists,
+    integer posture, a Reference of lists) and computes the same pressures."""
+    q = np.array([0.02, 0.1, -0.05, 0.2, 0.0])
+    target = [0.01, 0.0, -0.3]
+    as_arrays = Controller(robot, posture=np.zeros(5)).step(
+        q, np.zeros(5), Reference.hold(np.array(target)), 0.005
+    )
+    as_lists = Controller(robot, posture=np.zeros(5, dtype=int)).step(
+        q.tolist(), [0, 0, 0, 0, 0], Reference(target, [0, 0, 0], [0, 0, 0]), 0.005
+    )
+    np.testing.assert_array_equal(as_lists.pressure_pa, as_arrays.pressure_pa)
