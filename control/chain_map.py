@@ -147,6 +147,7 @@ class ChainMap:
 
     def evaluate(self, q: NDArray[np.float64], q_dot: NDArray[np.float64]) -> ChainState:
         """ξ, ξ̇, Jm, J̇m and J̇m·q̇ at (q, q̇) (float arrays of length nq)."""
+        q, q_dot = np.asarray(q, dtype=float), np.asarray(q_dot, dtype=float)
         n_xi, nq = self.n_xi, self.nq
         z = np.zeros
         out = ChainState(z(n_xi), z(n_xi), z((n_xi, nq)), z((n_xi, nq)), z(n_xi))

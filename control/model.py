@@ -177,7 +177,7 @@ class Robot:
     # --- dynamics (Pinocchio) -----------------------------------------------------------
     def chain_state(self, q: Array, q_dot: Array) -> ChainState:
         """ξ, ξ̇, Jm, J̇m of the augmented rigid chain."""
-        return self.chain.evaluate(np.asarray(q, float), np.asarray(q_dot, float))
+        return self.chain.evaluate(q, q_dot)
 
     def dynamics(self, q: Array, q_dot: Array) -> Dynamics:
         """B, c, g, K, D, A and the PAM elastic force e at (q, q̇)."""
@@ -185,8 +185,6 @@ class Robot:
 
     def update(self, q: Array, q_dot: Array) -> ModelUpdate:
         """All model terms at (q, q̇): dynamics, tip pose, tip Jacobian and J̇q̇."""
-        q = np.asarray(q, dtype=float)
-        q_dot = np.asarray(q_dot, dtype=float)
         model, data = self.model, self.data
         xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate(q, q_dot)  # ξ̈ when q̈ = 0
         frame = self._tip_frame
