@@ -32,6 +32,7 @@ from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
 from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
+from webapp.bench.baseline import percentiles_us, pinocchio_update_calls
 from webapp.core.bridges import free_port
 from webapp.core.control_loop import ControlLoop, next_tick_after
 from webapp.core.loop_stats import LoopStats
@@ -49,7 +50,11 @@ COINCIDENCE_NS = 10_000_000
 
 
 def bench_control_step(
-    robot: Robot, steps: int = 3000, period_s: float | None = None, realtime: bool = False
+    robot: Robot,
+    steps: int = 3000,
+    period_s: float | None = None,
+    realtime: bool = False,
+    with_baseline: bool = False,
 ) -> dict[str, float]:
     """Per-step time of estimate + model + control + allocation [µs], on plant frames.
 
@@ -57,13 +62,15 @@ def bench_control_step(
     period on an absolute schedule, sleeping between, as the control loop runs (on these VMs
     a step after a 5 ms sleep takes 2–3× as long: cold caches and a vCPU woken from idle).
     realtime: run under the loop's SCHED_FIFO priority, if permitted (in a thread of its own).
+    with_baseline: after each step, time the bare Pinocchio calls of its model update on the
+    same state (`bare_pinocchio_p50`, `bare_pinocchio_p99`).
     """
     if realtime:
         out: list[dict[str, float] | BaseException] = []
 
         def work() -> None:
             try:
-                out.append(_paced_steps_at_loop_priority(robot, steps, period_s))
+                out.append(_paced_steps_at_loop_priority(robot, steps, period_s, with_baseline))
             except BaseException as exc:  # raised again on the calling thread
                 out.append(exc)
 
@@ -73,20 +80,22 @@ def bench_control_step(
         if isinstance(out[0], BaseException):
             raise out[0]
         return out[0]
-    return _control_steps(robot, steps, period_s)
+    return _control_steps(robot, steps, period_s, with_baseline)
 
 
 def _paced_steps_at_loop_priority(
-    robot: Robot, steps: int, period_s: float | None
+    robot: Robot, steps: int, period_s: float | None, with_baseline: bool
 ) -> dict[str, float]:
     _label, restore = raise_thread_priority(CONTROL_PRIORITY)
     try:
-        return _control_steps(robot, steps, period_s)
+        return _control_steps(robot, steps, period_s, with_baseline)
     finally:
         restore()
 
 
-def _control_steps(robot: Robot, steps: int, period_s: float | None) -> dict[str, float]:
+def _control_steps(
+    robot: Robot, steps: int, period_s: float | None, with_baseline: bool
+) -> dict[str, float]:
     plant = SimPlant(robot.description, PlantConfig())
     mocap = MocapSynth(plant, plant.config, np.random.default_rng(0))
     frames = []
@@ -100,7 +109,8 @@ def _control_steps(robot: Robot, steps: int, period_s: float | None) -> dict[str
     estimator = Estimator(robot.description)
     controller = Controller(robot)
     ref = Reference.hold(np.array([0.0, 0.0, -0.31]))
-    samples = []
+    samples, bare = [], []
+    bare_calls = pinocchio_update_calls(robot)
     clock = time.perf_counter
     next_s = clock()
     for frame in frames:
@@ -112,8 +122,15 @@ def _control_steps(robot: Robot, steps: int, period_s: float | None) -> dict[str
         if est is not None:
             controller.step(est.q, est.q_dot, ref, 0.005, p_world_tip=est.p_world_tip)
         samples.append(clock() - t0)
-    arr = np.array(samples[100:]) * 1e6
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+        if with_baseline and est is not None:
+            chain = robot.chain_state(est.q, est.q_dot)
+            t1 = clock()
+            bare_calls(chain)
+            bare.append(clock() - t1)
+    out = percentiles_us(samples[100:])
+    if with_baseline:
+        out["bare_pinocchio_p50"], out["bare_pinocchio_p99"] = percentiles_us(bare[100:]).values()
+    return out
 
 
 def bare_ticks(

@@ -10,11 +10,7 @@ import numpy as np
 
 from control import Robot
 from hw.sim.config import PlantConfig
-
-
-def _percentiles_us(samples_s: list[float]) -> dict[str, float]:
-    arr = np.asarray(samples_s) * 1e6
-    return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99))}
+from webapp.bench.baseline import percentiles_us, pinocchio_update_calls
 
 
 def random_configurations(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -28,22 +24,14 @@ def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[s
     """Per-call time of `robot.update` (all model terms for one (q, q̇)) [µs], beside the
     bare Pinocchio calls it makes on the same model and chain states (`bare_pinocchio_*`),
     alternating so both see the same machine."""
-    import pinocchio as pin
-
     rng = np.random.default_rng(seed)
     Q = random_configurations(robot, calls, rng)
     Qd = rng.normal(0.0, 0.5, size=Q.shape)
     chain = [robot.chain_state(q, qd) for q, qd in zip(Q, Qd, strict=True)]
-    model, data = robot.model, robot.model.createData()
-    frame, world = model.getFrameId("tip"), pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    bare_calls = pinocchio_update_calls(robot)
 
     def bare(i: int) -> None:
-        xi, xi_dot, _, _, xi_ddot = chain[i]
-        pin.computeAllTerms(model, data, xi, xi_dot)
-        pin.getFrameJacobian(model, data, frame, world)
-        pin.forwardKinematics(model, data, xi, xi_dot, xi_ddot)
-        pin.updateFramePlacement(model, data, frame)
-        pin.getFrameClassicalAcceleration(model, data, frame, world)
+        bare_calls(chain[i])
 
     for i in range(min(200, calls)):  # warm caches and allocators
         robot.update(Q[i], Qd[i])
@@ -58,8 +46,8 @@ def bench_model_update(robot: Robot, calls: int = 5000, seed: int = 0) -> dict[s
         t2 = clock()
         ours.append(t1 - t0)
         theirs.append(t2 - t1)
-    out = _percentiles_us(ours)
-    baseline = _percentiles_us(theirs)
+    out = percentiles_us(ours)
+    baseline = percentiles_us(theirs)
     out["bare_pinocchio_p50"], out["bare_pinocchio_p99"] = baseline["p50"], baseline["p99"]
     out["ratio_p50"] = out["p50"] / baseline["p50"]
     return out
@@ -132,11 +120,11 @@ def run_bench(
         out["zenoh_roundtrip_us"] = bench_zenoh_roundtrip(1000, robot.n_channels)
     if "control" in only:
         say("control step: estimate + model + control + allocation (3000 frames)…")
-        out["control_step_us"] = bench_control_step(robot)
-        # Beside the bare Pinocchio calls the step makes (one model update's), same run.
-        bare = bench_model_update(robot, 2000)["bare_pinocchio_p50"]
-        out["control_step_us"]["bare_pinocchio_p50"] = bare
-        out["control_step_us"]["ratio_p50"] = out["control_step_us"]["p50"] / bare
+        # Each step followed by the bare Pinocchio calls it makes (one model update's) on the
+        # same state, so both see the same machine.
+        step = bench_control_step(robot, with_baseline=True)
+        step["ratio_p50"] = step["p50"] / step["bare_pinocchio_p50"]
+        out["control_step_us"] = step
     if "loop" in only:
         say(f"control loop at 500 Hz against sopra bridge sim for {loop_seconds:g} s…")
         out["loop"] = bench_loop(robot, 500.0, loop_seconds, realtime)
