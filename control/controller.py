@@ -265,10 +265,6 @@ class Controller:
         self._best_error = math.inf
         self.unreachable = False
 
-    def _pinv(self, J: Array) -> Array:
-        """Damped pseudo-inverse (`damped_pinv`) with this controller's gains."""
-        return damped_pinv(J, self.gains.singular_m, self.gains.damping_m)
-
     def step(
         self,
         q: Array,
