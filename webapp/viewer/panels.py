@@ -124,7 +124,9 @@ class Panels:
             actions.on_reset(event.client)
 
         @self.prismatic.on_update
-        def _(event: viser.GuiEvent) -> None:
+        async def _(event: viser.GuiEvent) -> None:
+            # On viser's loop, right after it set the box from the browser's message: the
+            # value read here is the browser's (telemetry syncs the box on this loop too).
             if event.client_id is None:
                 return  # the viewer synced the box from telemetry: not a request
             actions.on_prismatic(bool(self.prismatic.value), event.client)
@@ -147,7 +149,8 @@ class Panels:
             self.workspace_note.content = text
 
     def sync_prismatic(self, enabled: bool) -> None:
-        """Show the runtime's prismatic mode (fires our callback with client None)."""
+        """Show the runtime's prismatic mode (fires our callback with client None); on viser's
+        loop (see `Viewer`), so it never lands between a browser's click and its request."""
         if self.prismatic.value != enabled:
             self.prismatic.value = enabled
 

@@ -263,8 +263,9 @@ class Viewer:
         state = snapshot.state
         self.traces.update(active_trajectory(self.runtime, snapshot), now)
         self.objects.update(self.runtime.scene_objects())
-        if self.commands.settled("prismatic", state.t_ns):
-            self.panels.sync_prismatic(state.prismatic_enabled)
+        if self.server is not None:
+            with contextlib.suppress(RuntimeError):  # the server is stopping
+                self.server.get_event_loop().call_soon_threadsafe(self._sync_prismatic, state)
         if self._plot:
             samples = list(self._plot)
             if len(samples) == 1:  # just connected: a flat line at the current values
@@ -279,6 +280,14 @@ class Viewer:
             + self.access.status_line()
         )
         self.panels.show_workspace_note(self.workspace.note)
+
+    def _sync_prismatic(self, state: TelemetryState) -> None:
+        """On viser's loop, where a browser's click sets the box and, in the same step, marks
+        its request in flight: the box shows telemetry's mode only once no request is on its
+        way (from the update thread, a sync could land between the two and turn the click
+        into a request of the old mode)."""
+        if self.commands.settled("prismatic", state.t_ns):
+            self.panels.sync_prismatic(state.prismatic_enabled)
 
     # --- PanelActions (viser's threads) -----------------------------------------------------
     def on_estop(self, client: viser.ClientHandle | None) -> None:
