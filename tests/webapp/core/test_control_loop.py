@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import itertools
 import math
 import os
@@ -339,6 +340,22 @@ def test_killed_bridge_makes_the_loop_safe_and_vent(
     asyncio.run(main())
 
 
+def test_the_heap_from_before_the_run_is_out_of_the_collectors_walk_while_it_runs(
+    endpoint: str, description: RobotDescription
+) -> None:
+    """A collection on any thread stops the loop's: while it runs, the heap it started with
+    (most of the process's) is frozen (webapp/core/collector.py), and thawed when it ends."""
+
+    async def main() -> None:
+        assert gc.get_freeze_count() == 0
+        async with running_loop(endpoint, description) as h:
+            await wait_until(lambda: h.loop.stats.steps > 10, "the loop ticking", 5.0)
+            assert gc.get_freeze_count() > 10_000
+        assert gc.get_freeze_count() == 0
+
+    asyncio.run(main())
+
+
 def test_a_step_that_raises_vents_and_the_loop_ticks_on(
     endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
 ) -> None:
@@ -348,6 +365,8 @@ def test_a_step_that_raises_vents_and_the_loop_ticks_on(
     async def main() -> None:
         async with running_loop(endpoint, description) as h:
             await start_bridge(h, spawn_bridge, endpoint)
+            sent: list[ValveCommand] = []
+            h.loop.on_command = sent.append
             h.loop.fail_at_step = h.loop.stats.steps + 20
             await wait_until(lambda: h.loop.stats.step_errors == 1, "the failing step", 3.0)
             failed_seq = h.loop.failed_after_seq
@@ -360,9 +379,11 @@ def test_a_step_that_raises_vents_and_the_loop_ticks_on(
             await wait_until(lambda: h.loop.mode == "holding", "holding after re-arm", 3.0)
 
         # The failing step's own command held the arm; the next one, sent by the guard, vents.
-        held = next(c for c, _ in received if c.seq == failed_seq)
+        # (Sent, as the loop published them: the wire may drop one of two commands sent back
+        # to back, `CongestionControl.DROP`; every later one vents too.)
+        held = next(c for c in sent if c.seq == failed_seq)
         assert any(p > 0 for p in held.pressure_pa)
-        vent = next(c for c, _ in received if c.seq == failed_seq + 1)
+        vent = next(c for c in sent if c.seq == failed_seq + 1)
         assert vent.pressure_pa == [0.0] * N
         after = [c for c, _ in received if c.seq > failed_seq]
         assert len(after) > 50 and all(p == 0.0 for c in after for p in c.pressure_pa)

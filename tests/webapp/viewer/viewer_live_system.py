@@ -144,9 +144,28 @@ class LiveSystem:
                 gizmo = self.viewer.gizmo.status if self.viewer is not None else "-"
                 raise AssertionError(
                     f"timed out after {timeout_s} s waiting for {what}\nmode {self.mode()}; "
-                    f"gizmo status {gizmo!r}; last events {events}\n{log}"
+                    f"gizmo status {gizmo!r}; last events {events}\n{self.loop_report()}\n{log}"
                 )
             time.sleep(0.01)
+
+    def loop_report(self) -> str:
+        """What the control loop did, for a failure's message: the newest snapshot's age and
+        faults, the loop's timing and the last fault transitions."""
+        control, snap = self.runtime.control, self.runtime.snapshot
+        if control is None or snap is None:
+            return "loop: not running"
+        stats = control.stats.summary()
+        timing = {k: stats[k] for k in ("steps", "misses", "stale_holds", "step_errors")}
+        worst = {k: stats[k]["max"] for k in ("compute_us", "lateness_us")}
+        now_ns = time.monotonic_ns()
+        transitions = [
+            f"{(t - now_ns) * 1e-9:+.2f} s {'raised' if up else 'cleared'} {text}"
+            for t, text, up in list(control.fault_log)[-6:]
+        ]
+        return (
+            f"snapshot {(time.time_ns() - snap.state.t_ns) * 1e-9:.2f} s old, faults "
+            f"{snap.state.faults}; loop {timing}, max {worst}; fault transitions {transitions}"
+        )
 
     def stop(self) -> None:
         if self.viewer is not None:
