@@ -24,7 +24,6 @@ from control.trajectories import Trajectory
 from hw.frames import frame_bodies
 from hw.link import Link, age_s
 from hw.messages import TelemetryState, ValveCommand, as_floats
-from webapp.core.collector import startup_heap_frozen
 from webapp.core.fault_episodes import FaultTracker
 from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
@@ -195,7 +194,7 @@ class ControlLoop:
         else:
             self.stats.scheduling = NOT_ASKED
         try:
-            with quick_gil_hand_over(), startup_heap_frozen():
+            with quick_gil_hand_over():
                 await self._ticks()
         finally:
             restore()

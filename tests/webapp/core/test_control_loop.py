@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import itertools
 import math
 import os
@@ -336,22 +335,6 @@ def test_killed_bridge_makes_the_loop_safe_and_vent(
         assert all(p == 0.0 for c in vented for p in c.pressure_pa)
         assert all(p == 0.0 for p in last.pressure_pa)
         assert age is not None and age > 0.5
-
-    asyncio.run(main())
-
-
-def test_the_heap_from_before_the_run_is_out_of_the_collectors_walk_while_it_runs(
-    endpoint: str, description: RobotDescription
-) -> None:
-    """A collection on any thread stops the loop's: while it runs, the heap it started with
-    (most of the process's) is frozen (webapp/core/collector.py), and thawed when it ends."""
-
-    async def main() -> None:
-        assert gc.get_freeze_count() == 0
-        async with running_loop(endpoint, description) as h:
-            await wait_until(lambda: h.loop.stats.steps > 10, "the loop ticking", 5.0)
-            assert gc.get_freeze_count() > 10_000
-        assert gc.get_freeze_count() == 0
 
     asyncio.run(main())
 
