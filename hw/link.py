@@ -1,8 +1,8 @@
 """The server's Zenoh link (`Link`) and the bridges' side of the same wire (`BridgeLink`).
 
 Zenoh callbacks run on Zenoh threads. Here they only decode (or count and drop) and hand the
-message on: `Link` via `loop.call_soon_threadsafe`, so all its state changes on the asyncio
-loop thread. They never block and never call Zenoh.
+message on: `Link` puts it in an inbox that its asyncio loop's thread drains, so all its state
+changes on that thread. They never block and never call Zenoh.
 """
 
 import asyncio
@@ -10,6 +10,7 @@ import json
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any, NamedTuple, Self, TypeVar
 
@@ -50,6 +51,10 @@ def age_s(now_ns: int, arrival_ns: int) -> float:
 T = TypeVar("T")
 Arrival = Callable[[T, int], None]
 """Callback of a message and its arrival time [ns] (clock_ns at the Zenoh callback)."""
+
+
+POLL_GRACE_NS = 20_000_000
+"""A message wakes the loop's thread unless `Link.poll()` ran this recently [ns]."""
 
 
 class LinkError(RuntimeError):
@@ -207,6 +212,12 @@ class Link(_Endpoint):
     on_mocap(frame, arrival_ns) with the frame as it came, on_valve_state(state, arrival_ns),
     on_alive(name, alive) with name "valves" or "mocap". `latest_mocap` holds the newest frame
     in the mount frame (`hw.frames.in_mount_frame`).
+
+    Mocap frames and valve states wait in an inbox for the loop's thread. An owner that
+    calls `poll()` every tick (the control loop) takes them there, and no message wakes the
+    thread. Otherwise each message wakes the loop (`call_soon_threadsafe`) and is delivered
+    at once. Waking the thread at 300 messages/s cost the served process more than the
+    messages did, and the control loop reads them only at its tick.
     """
 
     def __init__(
@@ -230,6 +241,9 @@ class Link(_Endpoint):
         self._latest_mocap: tuple[MocapFrame, int] | None = None
         self._latest_valve_state: tuple[ValveState, int] | None = None
         self._alive = {"valves": False, "mocap": False}
+        self._inbox: deque[tuple[Arrival[Any], Any, int]] = deque()
+        self._polled_ns = -(2**62)
+        """When `poll()` last ran (clock_ns) [ns]."""
 
     def _declare(self) -> None:
         k, n, realtime = self.keys, self.n_channels, zenoh.Priority.REAL_TIME
@@ -278,7 +292,28 @@ class Link(_Endpoint):
         self._loop.call_soon_threadsafe(fn, *args)
 
     def _handoff(self, fn: Arrival[T]) -> Arrival[T]:
-        return lambda msg, arrival_ns: self._call(fn, msg, arrival_ns)
+        def arrive(msg: T, arrival_ns: int) -> None:  # on a Zenoh thread
+            self._inbox.append((fn, msg, arrival_ns))
+            if arrival_ns - self._polled_ns > POLL_GRACE_NS:  # nobody polls: wake the loop
+                self._loop.call_soon_threadsafe(self._drain)
+
+        return arrive
+
+    def poll(self) -> None:
+        """On the loop's thread: deliver the messages that arrived since the last call. Call it
+        at least every `POLL_GRACE_NS`, or messages wake the loop's thread again."""
+        self._polled_ns = self._clock_ns()
+        self._drain()
+
+    def _drain(self) -> None:
+        inbox = self._inbox
+        while inbox:
+            fn, msg, arrival_ns = inbox.popleft()
+            try:
+                fn(msg, arrival_ns)
+            except Exception as e:  # a callback's bug must not reach the loop polling
+                self._count(dropped=True)
+                _log.debug("dropped a message on delivery: %s", e)
 
     def _got_mocap(self, frame: MocapFrame, arrival_ns: int) -> None:
         if self._closing:

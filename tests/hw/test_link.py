@@ -5,12 +5,13 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 import zenoh
 
 from hw.keys import Keys
-from hw.link import BridgeLink, Link, LinkError
+from hw.link import POLL_GRACE_NS, BridgeLink, Link, LinkError
 from hw.messages import (
     MessageError,
     MocapBody,
@@ -220,6 +221,74 @@ def test_valve_state_is_delivered_on_the_loop_thread(endpoint: str, closing: Clo
         assert latest is not None and latest[0].fault == "vented"
 
     asyncio.run(main())
+
+
+class WakeCountingLoop(asyncio.SelectorEventLoop):
+    """A real event loop that notes each wake-up from another thread."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.wakes: list[int] = []  # list.append is atomic across Zenoh's threads
+
+    def call_soon_threadsafe(self, callback: Any, *args: Any, context: Any = None) -> Any:
+        self.wakes.append(threading.get_ident())
+        return super().call_soon_threadsafe(callback, *args, context=context)
+
+
+def test_a_polling_owner_takes_messages_at_its_poll_and_none_wakes_its_loop(
+    endpoint: str, closing: Closer
+) -> None:
+    """The control loop polls every tick: frames then wait for its poll, in order, on its
+    thread, and wake nothing. Once nobody has polled for `POLL_GRACE_NS`, each frame wakes
+    the loop again and is delivered without a poll."""
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        assert isinstance(loop, WakeCountingLoop)
+        delivered: list[tuple[int, int]] = []
+
+        def on_mocap(f: MocapFrame, _arrival_ns: int) -> None:
+            delivered.append((f.seq, threading.get_ident()))
+
+        link, bridge, _ = start_pair(endpoint, closing, on_mocap=on_mocap)
+        await publish_until(
+            lambda seq: bridge.publish_mocap_frame(frame(seq)), lambda: bool(delivered), "a frame"
+        )
+
+        async def burst(first: int) -> list[int]:
+            """100 frames 2 ms apart; the seqs of them delivered within 0.2 s of the last."""
+            n0 = len(delivered)
+            for seq in range(first, first + 100):
+                bridge.publish_mocap_frame(frame(seq))
+                await asyncio.sleep(0.002)
+            await asyncio.sleep(0.2)
+            return [s for s, _ in delivered[n0:] if s >= first]
+
+        async def poll_every_tick() -> None:
+            while True:
+                link.poll()
+                await asyncio.sleep(0.005)
+
+        poller = asyncio.create_task(poll_every_tick())
+        await asyncio.sleep(0.05)
+        woken = len(loop.wakes)
+        got = await burst(1000)
+        polled_wakes = len(loop.wakes) - woken
+        poller.cancel()
+        await asyncio.sleep(2 * POLL_GRACE_NS * 1e-9)
+        woken = len(loop.wakes)
+        got_unpolled = await burst(2000)
+        unpolled_wakes = len(loop.wakes) - woken
+
+        assert len(got) >= 50 and got == sorted(got)  # DROP congestion control may lose some
+        assert {t for _, t in delivered} == {threading.get_ident()}
+        # a poll more than the grace late (a loaded machine) lets a few frames wake the loop
+        assert polled_wakes < len(got) // 2, (polled_wakes, len(got))
+        assert len(got_unpolled) >= 50 and got_unpolled == sorted(got_unpolled)
+        assert unpolled_wakes >= len(got_unpolled)
+
+    with asyncio.Runner(loop_factory=WakeCountingLoop) as runner:
+        runner.run(main())
 
 
 def test_malformed_payloads_are_counted_dropped_and_the_link_keeps_working(
