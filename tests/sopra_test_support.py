@@ -1,5 +1,6 @@
 """Helpers shared by tests in several directories: free loopback ports, polling,
-`sopra bridge sim` children that are always stopped, and a `Runtime` + `TaskRunner` served
+`sopra bridge sim` children that are always stopped, an event loop that counts its
+wake-ups from other threads, and a `Runtime` + `TaskRunner` served
 on an asyncio loop in a background thread (as `sopra serve` composes them)."""
 
 from __future__ import annotations
@@ -36,6 +37,18 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+class WakeCountingLoop(asyncio.SelectorEventLoop):
+    """A real event loop that notes each wake-up from another thread."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.wakes: list[int] = []  # list.append is atomic across Zenoh's threads
+
+    def call_soon_threadsafe(self, callback: Any, *args: Any, context: Any = None) -> Any:
+        self.wakes.append(threading.get_ident())
+        return super().call_soon_threadsafe(callback, *args, context=context)
 
 
 def process_running(pid: int) -> bool:

@@ -5,10 +5,10 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import pytest
 import zenoh
+from sopra_test_support import WakeCountingLoop
 
 from hw.keys import Keys
 from hw.link import POLL_GRACE_NS, BridgeLink, Link, LinkError
@@ -221,18 +221,6 @@ def test_valve_state_is_delivered_on_the_loop_thread(endpoint: str, closing: Clo
         assert latest is not None and latest[0].fault == "vented"
 
     asyncio.run(main())
-
-
-class WakeCountingLoop(asyncio.SelectorEventLoop):
-    """A real event loop that notes each wake-up from another thread."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.wakes: list[int] = []  # list.append is atomic across Zenoh's threads
-
-    def call_soon_threadsafe(self, callback: Any, *args: Any, context: Any = None) -> Any:
-        self.wakes.append(threading.get_ident())
-        return super().call_soon_threadsafe(callback, *args, context=context)
 
 
 def test_a_polling_owner_takes_messages_at_its_poll_and_none_wakes_its_loop(

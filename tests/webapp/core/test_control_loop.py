@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from sopra_test_support import BridgeProcess
+from sopra_test_support import BridgeProcess, WakeCountingLoop
 
 from control.controller import Controller
 from control.description import RobotDescription, load_description
@@ -210,7 +210,8 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
     them in order, all but 1 % at most (the command publisher drops rather than blocks the
     loop when Zenoh's queue is full: CongestionControl.DROP, seen once in a stall of a loaded
     CI machine); steps = rate × time (±10 %), compute time p50 > 0; the loop is 'safe'
-    (vented) before frames, then 'holding'."""
+    (vented) before frames, then 'holding'. Frames and valve states reach the loop at its
+    ticks (`Link.poll`): they do not wake its thread."""
 
     async def main() -> None:
         async with running_loop(endpoint, description) as h:
@@ -218,8 +219,12 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             await start_bridge(h, spawn_bridge, endpoint)
             await asyncio.sleep(0.2)
             n0, steps0, t0 = len(h.observer.snapshot()), h.loop.stats.steps, time.monotonic()
+            loop = asyncio.get_running_loop()
+            assert isinstance(loop, WakeCountingLoop)
+            wakes0, received0 = len(loop.wakes), h.link.stats.received
             await asyncio.sleep(2.0)
             steps1, t1 = h.loop.stats.steps, time.monotonic()
+            wakes, arrived = len(loop.wakes) - wakes0, h.link.stats.received - received0
             received = h.observer.snapshot()
             summary = h.loop.stats.summary()
             policy_running = os.sched_getscheduler(0)  # the loop runs on this thread
@@ -248,6 +253,8 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
         assert len(window) >= (steps1 - steps0) - summary["misses"] - 2
         assert summary["compute_us"]["p50"] > 0
         assert summary["mocap_to_command_us"]["p50"] > 0
+        # ~600 messages in 2 s; a tick more than 20 ms late (a stall) lets a few wake it
+        assert arrived >= 300 and wakes < 0.1 * arrived, (wakes, arrived)
         # The loop's thread runs under SCHED_FIFO while it ticks (or says why not), and gets
         # its normal policy back when the loop ends.
         if summary["scheduling"].startswith("SCHED_FIFO"):
@@ -268,7 +275,8 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
         holding = [c for c, _ in window]
         assert all(c.pressure_pa[7] > 0.0 for c in holding)  # the PAMs carry the arm
 
-    asyncio.run(main())
+    with asyncio.Runner(loop_factory=WakeCountingLoop) as runner:
+        runner.run(main())
 
 
 def test_a_slow_step_is_counted_in_misses(endpoint: str, description: RobotDescription) -> None:
