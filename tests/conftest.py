@@ -2,6 +2,8 @@
 puts it there when it loads this file), so test modules and conftests anywhere below import
 the shared helpers as `sopra_test_support`."""
 
+import gc
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -31,6 +33,20 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         where = item.path.relative_to(_TESTS).as_posix()
         if any(where == p or where.startswith(p + "/") for p in _SYSTEM):
             item.add_marker(pytest.mark.system)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Freeze what the imports and the collection built out of the collector's walk.
+
+    That is ~210 000 objects, and a full collection walked them all: 190–570 ms with every
+    thread of this process stopped, longer on a loaded machine. The in-process servers' loops
+    then missed the bridges' 100 ms watchdog and the 0.5 s stale-mocap limit (safe mode),
+    which `sopra serve`, a smaller process, does not. Frozen objects are kept, never freed,
+    and none of them is garbage after a collection. Only done while this is the process's
+    one thread: no collection can be running elsewhere."""
+    if threading.active_count() == 1:
+        gc.collect()
+        gc.freeze()
 
 
 @pytest.fixture(scope="session", autouse=True)
