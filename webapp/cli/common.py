@@ -73,9 +73,13 @@ def add_realtime_flag(parser: argparse.ArgumentParser, bridge: bool = False) -> 
 
 def bridge_scheduling(args: argparse.Namespace, prog: str) -> str:
     """Put this bridge process (every thread it starts after) under SCHED_FIFO
-    `BRIDGE_PRIORITY` unless `--no-realtime`; say which scheduling it runs under."""
+    `BRIDGE_PRIORITY` unless `--no-realtime`; say which scheduling it runs under. Also
+    freezes the heap its imports built (`webapp.core.collector`): call it before any thread
+    starts."""
+    from webapp.core.collector import freeze_imported_heap
     from webapp.core.scheduling import NOT_ASKED, raise_process_priority
 
+    freeze_imported_heap()
     label = NOT_ASKED if args.no_realtime else raise_process_priority()
     stderr(f"{prog}: {label}")
     return label

@@ -34,6 +34,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from control.description import load_description
     from webapp.core.access import check_origin, operator_token
+    from webapp.core.collector import freeze_imported_heap
     from webapp.core.runtime import ServeSettings
     from webapp.serve import ServeError, serve
     from webapp.viewer.redraw import check_rate_hz as check_viewer_rate_hz
@@ -71,6 +72,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"  send it as `Authorization: Bearer <token>`; the e-stop never needs it",
             flush=True,
         )
+    freeze_imported_heap()  # before any thread starts (webapp/core/collector.py)
     try:
         # uvloop: the API's event loop costs about half the CPU per request of asyncio's.
         uvloop.run(serve(settings, description, say=lambda m: print(m, flush=True)))
