@@ -54,7 +54,8 @@ Arrival = Callable[[T, int], None]
 
 
 POLL_GRACE_NS = 20_000_000
-"""A message wakes the loop's thread unless `Link.poll()` ran this recently [ns]."""
+"""A message wakes the loop's thread unless `Link.poll()` ran this recently, or within the
+interval its last call promised (whichever is longer) [ns]."""
 
 
 class LinkError(RuntimeError):
@@ -217,7 +218,8 @@ class Link(_Endpoint):
     calls `poll()` every tick (the control loop) takes them there, and no message wakes the
     thread. Otherwise each message wakes the loop (`call_soon_threadsafe`) and is delivered
     at once. Waking the thread at 300 messages/s cost the served process more than the
-    messages did, and the control loop reads them only at its tick.
+    messages did, and the control loop reads them only at its tick. Liveliness changes
+    always wake the loop, so one may be handled before frames that arrived ahead of it.
     """
 
     def __init__(
@@ -242,8 +244,12 @@ class Link(_Endpoint):
         self._latest_valve_state: tuple[ValveState, int] | None = None
         self._alive = {"valves": False, "mocap": False}
         self._inbox: deque[tuple[Arrival[Any], Any, int]] = deque()
-        self._polled_ns = -(2**62)
-        """When `poll()` last ran (clock_ns) [ns]."""
+        self._wake_after_ns = -(2**62)
+        """Messages arriving later than this (clock_ns) wake the loop: nobody polls [ns]."""
+
+    def close(self) -> None:
+        super().close()
+        self._inbox.clear()  # never to be delivered
 
     def _declare(self) -> None:
         k, n, realtime = self.keys, self.n_channels, zenoh.Priority.REAL_TIME
@@ -294,15 +300,20 @@ class Link(_Endpoint):
     def _handoff(self, fn: Arrival[T]) -> Arrival[T]:
         def arrive(msg: T, arrival_ns: int) -> None:  # on a Zenoh thread
             self._inbox.append((fn, msg, arrival_ns))
-            if arrival_ns - self._polled_ns > POLL_GRACE_NS:  # nobody polls: wake the loop
-                self._loop.call_soon_threadsafe(self._drain)
+            if arrival_ns > self._wake_after_ns:  # nobody polls: wake the loop
+                try:
+                    self._loop.call_soon_threadsafe(self._drain)
+                except RuntimeError:  # the loop is closed: nobody will ever drain
+                    self._inbox.clear()
+                    raise
 
         return arrive
 
-    def poll(self) -> None:
-        """On the loop's thread: deliver the messages that arrived since the last call. Call it
-        at least every `POLL_GRACE_NS`, or messages wake the loop's thread again."""
-        self._polled_ns = self._clock_ns()
+    def poll(self, next_within_ns: int = 0) -> None:
+        """On the loop's thread: deliver the messages that arrived since the last call.
+        `next_within_ns`: the caller polls again within this long (e.g. two of its periods);
+        until then, and at least `POLL_GRACE_NS`, messages wait for it and wake nothing."""
+        self._wake_after_ns = self._clock_ns() + max(POLL_GRACE_NS, next_within_ns)
         self._drain()
 
     def _drain(self) -> None:
@@ -311,9 +322,10 @@ class Link(_Endpoint):
             fn, msg, arrival_ns = inbox.popleft()
             try:
                 fn(msg, arrival_ns)
-            except Exception as e:  # a callback's bug must not reach the loop polling
-                self._count(dropped=True)
-                _log.debug("dropped a message on delivery: %s", e)
+            except Exception as e:  # as asyncio reports a failed callback; the rest go on
+                self._loop.call_exception_handler(
+                    {"message": f"delivering a message failed: {e!r}", "exception": e}
+                )
 
     def _got_mocap(self, frame: MocapFrame, arrival_ns: int) -> None:
         if self._closing:

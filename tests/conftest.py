@@ -41,9 +41,9 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     That is ~210 000 objects, and a full collection walked them all: 190–570 ms with every
     thread of this process stopped, longer on a loaded machine. The in-process servers' loops
     then missed the bridges' 100 ms watchdog and the 0.5 s stale-mocap limit (safe mode),
-    which `sopra serve`, a smaller process, does not. Frozen objects are kept, never freed,
-    and none of them is garbage after a collection. Only done while this is the process's
-    one thread: no collection can be running elsewhere."""
+    which `sopra serve` does not. The collector skips frozen objects; reference counting
+    still frees them. Only done while this is the process's one thread: no collection can
+    be running elsewhere (webapp/core/collector.py)."""
     if threading.active_count() == 1:
         gc.collect()
         gc.freeze()

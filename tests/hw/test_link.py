@@ -5,6 +5,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 import zenoh
@@ -499,6 +500,40 @@ def test_messages_after_the_loop_closed_are_dropped_not_raised(
         seq += 1
         time.sleep(0.01)
     assert link.stats.received == 0 and link.latest_mocap is None
+    assert not link._inbox  # nothing is kept for a loop that will never drain it
+
+
+def test_a_failing_callback_is_reported_and_later_messages_still_come(
+    endpoint: str, closing: Closer
+) -> None:
+    """An exception in on_mocap reaches the loop's exception handler (as a failed asyncio
+    callback would), and the messages after it are still delivered, polled or not."""
+
+    async def main() -> None:
+        reported: list[dict[str, Any]] = []
+        asyncio.get_running_loop().set_exception_handler(lambda _l, ctx: reported.append(ctx))
+        seqs: list[int] = []
+
+        def on_mocap(f: MocapFrame, _arrival_ns: int) -> None:
+            seqs.append(f.seq)
+            if len(seqs) == 1:
+                raise ValueError("a bug in a callback")
+
+        link, bridge, _ = start_pair(endpoint, closing, on_mocap=on_mocap)
+        await publish_until(
+            lambda seq: bridge.publish_mocap_frame(frame(seq)), lambda: len(seqs) >= 3, "frames"
+        )
+        link.poll()
+        n = len(seqs)
+        await publish_until(
+            lambda seq: bridge.publish_mocap_frame(frame(seq)),
+            lambda: link.poll() or len(seqs) >= n + 3,
+            "frames while polled",
+        )
+        assert len(reported) == 1 and isinstance(reported[0]["exception"], ValueError)
+        assert link.latest_mocap is not None and link.latest_mocap[0].seq == seqs[-1]
+
+    asyncio.run(main())
 
 
 def test_close_while_frames_stream_in_returns_promptly(endpoint: str, closing: Closer) -> None:

@@ -3,9 +3,10 @@ it starts a thread.
 
 A full collection walks every tracked object with all threads stopped. `sopra serve` holds
 ~135 000 objects after its imports, and a full collection of them took 115–135 ms on the
-2-vCPU VM; a bridge's watchdog vents after 100 ms without a command. Frozen objects are
-never walked (nor freed: none of them is garbage right after a collection), so later
-collections walk only what the running process made. Why only before other threads exist:
+2-vCPU VM; a bridge's watchdog vents after 100 ms without a command. The collector never
+walks frozen objects, so later collections walk only what the running process made.
+Reference counting still frees a frozen object; only a cycle among frozen objects would stay,
+and right after a collection there is none. Why only before other threads exist:
 docs/architecture.md, "Control loop".
 """
 

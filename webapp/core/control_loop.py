@@ -215,7 +215,8 @@ class ControlLoop:
             start = self.clock_ns()
             self.stats.lateness_us.append((start - next_tick) / 1e3)
             with self.lock:
-                self.link.poll()  # the mocap and valve state that arrived since the last tick
+                # the mocap and valve state that arrived since the last tick
+                self.link.poll(next_within_ns=2 * period)
                 self.guarded_step(start)
             end = self.clock_ns()
             self.stats.compute_us.append((end - start) / 1e3)

@@ -1,18 +1,18 @@
 """Freezing the imported heap (webapp/core/collector.py), in fresh interpreters: the
-process's first call freezes, a second does not, nor does a process with another thread."""
+process's first call freezes, a second does not, nor does a process with another thread or
+one that froze already."""
 
 from __future__ import annotations
 
-import gc
 import subprocess
 import sys
-
-from webapp.core.collector import freeze_imported_heap
 
 PROBE = """
 import gc, sys, threading
 import numpy, pinocchio  # a heap worth freezing
 from webapp.core.collector import freeze_imported_heap
+if sys.argv[1] == "frozen":
+    gc.freeze()  # as the test runner does after collecting (tests/conftest.py)
 if sys.argv[1] == "thread":
     stop = threading.Event()
     threading.Thread(target=stop.wait, daemon=True).start()
@@ -44,8 +44,5 @@ def test_a_process_with_another_thread_is_left_alone() -> None:
 
 
 def test_a_process_that_froze_already_is_left_alone() -> None:
-    # the test runner froze its imports after collecting (tests/conftest.py)
-    before = gc.get_freeze_count()
-    assert before > 0
-    assert not freeze_imported_heap()
-    assert gc.get_freeze_count() == before
+    first, _, _, second = probe("frozen")
+    assert not first and not second
