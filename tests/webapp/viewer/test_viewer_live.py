@@ -86,6 +86,7 @@ def test_drag_moves_target_and_arm_follows_and_other_browser_sees_it(live: LiveS
     print(f"\ndrag → tip within 5 mm of the new target after {seconds:.2f} s")
 
 
+@pytest.mark.timeout(300)  # its waits follow the measured refusal: they fail first
 def test_refused_drag_snaps_back_and_tells_the_dragger(live: LiveSystem) -> None:
     """An unreachable drag target leaves the runtime's target alone, the gizmo returns to
     it and the dragging browser gets a notification.
@@ -93,7 +94,9 @@ def test_refused_drag_snaps_back_and_tells_the_dragger(live: LiveSystem) -> None
     Refusing a far point takes the runtime a whole reachability search (every IK start
     fails): ~0.2 s here, seconds on a loaded CI machine. The drag is answered by one such
     search (its end has the same position as its one update); the browser waits for it, 3 s
-    plus three times what the same refusal took the runtime just before."""
+    plus three times what the same refusal took the runtime just before. Those waits, not
+    the module's 60 s cap, bound the test: on a slow machine the cap cut it short and its
+    alarm, landing in a collector callback, crashed the pytest session."""
     far = np.array([0.3, 0.3, 0.1])
     t0 = time.monotonic()
     with pytest.raises(UnreachableTargetError):
