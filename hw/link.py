@@ -302,7 +302,7 @@ class Link(_Endpoint):
             self._inbox.append((fn, msg, arrival_ns))
             if arrival_ns > self._wake_after_ns:  # nobody polls: wake the loop
                 try:
-                    self._loop.call_soon_threadsafe(self._drain)
+                    self._call(self._drain)
                 except RuntimeError:  # the loop is closed: nobody will ever drain
                     self._inbox.clear()
                     raise

@@ -2,8 +2,6 @@
 puts it there when it loads this file), so test modules and conftests anywhere below import
 the shared helpers as `sopra_test_support`."""
 
-import gc
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -44,9 +42,9 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     which `sopra serve` does not. The collector skips frozen objects; reference counting
     still frees them. Only done while this is the process's one thread: no collection can
     be running elsewhere (webapp/core/collector.py)."""
-    if threading.active_count() == 1:
-        gc.collect()
-        gc.freeze()
+    from webapp.core.collector import freeze_imported_heap
+
+    freeze_imported_heap()
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import logging
 
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
@@ -73,8 +72,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"  send it as `Authorization: Bearer <token>`; the e-stop never needs it",
             flush=True,
         )
-    if not freeze_imported_heap():  # before any thread starts (webapp/core/collector.py)
-        logging.getLogger(__name__).info("the imported heap was not frozen (frozen already?)")
+    freeze_imported_heap()  # before any thread starts (webapp/core/collector.py)
     try:
         # uvloop: the API's event loop costs about half the CPU per request of asyncio's.
         uvloop.run(serve(settings, description, say=lambda m: print(m, flush=True)))
