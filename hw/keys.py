@@ -97,7 +97,6 @@ ALL_SERVERS_ALIVE: Final = f"{NAMESPACE}/*/alive/server"
 """Liveliness tokens of every robot's server."""
 ALL_ALIVE: Final = f"{NAMESPACE}/*/alive/*"
 """Every liveliness token of every robot (servers and bridges)."""
-ALL_INFO: Final = f"{NAMESPACE}/*/info"
 
 
 def robot_of_key(key: str) -> str | None:

@@ -17,7 +17,7 @@ from typing import Any, NamedTuple, Self, TypeVar
 import zenoh
 
 from hw.frames import in_mount_frame
-from hw.keys import ALL_INFO, ALL_SERVERS_ALIVE, Keys, robot_of_key
+from hw.keys import ALL_SERVERS_ALIVE, Keys, robot_of_key
 from hw.messages import (
     MalformedLog,
     MessageError,
@@ -52,6 +52,9 @@ T = TypeVar("T")
 Arrival = Callable[[T, int], None]
 """Callback of a message and its arrival time [ns] (clock_ns at the Zenoh callback)."""
 
+
+INFO_TIMEOUT_S = 10.0
+"""How long `Link` waits for another server's `info` before asking again [s]."""
 
 POLL_GRACE_NS = 20_000_000
 """A message wakes the loop's thread unless `Link.poll()` ran this recently, or within the
@@ -205,6 +208,15 @@ class _Endpoint:
                 self._received += 1
 
 
+class _Server:
+    """Another server, as `Link.robots` keeps it: its answer and when it was asked."""
+
+    def __init__(self) -> None:
+        self.info: dict[str, Any] | None = None
+        self.asked_at = 0.0
+        """When its `info` was last asked for (time.monotonic) [s]."""
+
+
 class Link(_Endpoint):
     """The server's side: publishes valve commands and telemetry, receives mocap and valve state.
 
@@ -212,7 +224,8 @@ class Link(_Endpoint):
     message and its arrival time [ns] (`clock_ns`, monotonic by default):
     on_mocap(frame, arrival_ns) with the frame as it came, on_valve_state(state, arrival_ns),
     on_alive(name, alive) with name "valves" or "mocap". `latest_mocap` holds the newest frame
-    in the mount frame (`hw.frames.in_mount_frame`).
+    in the mount frame (`hw.frames.in_mount_frame`). `info` (JSON) answers queries on
+    `sopra/<robot>/info`: how to reach this server, for the other servers' `robots()`.
 
     Mocap frames and valve states wait in an inbox for the loop's thread. An owner that
     calls `poll()` every tick (the control loop) takes them there, and no message wakes the
@@ -232,11 +245,13 @@ class Link(_Endpoint):
         on_mocap: Arrival[MocapFrame] | None = None,
         on_valve_state: Arrival[ValveState] | None = None,
         on_alive: Callable[[str, bool], None] | None = None,
+        info: dict[str, Any] | None = None,
         malformed: MalformedLog | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         super().__init__(settings, keys, n_channels, malformed, clock_ns)
         self._loop = loop
+        self._info = json.dumps(info if info is not None else {}).encode()
         self._on_mocap = on_mocap
         self._on_valve_state = on_valve_state
         self._on_alive = on_alive
@@ -246,6 +261,10 @@ class Link(_Endpoint):
         self._inbox: deque[tuple[Arrival[Any], Any, int]] = deque()
         self._wake_after_ns = -(2**62)
         """Messages arriving later than this (clock_ns) wake the loop: nobody polls [ns]."""
+        self._servers: dict[str, _Server] = {}
+        """The robots whose server's liveliness token is up → what they told of themselves;
+        under `_servers_lock`, as `robots()` may be called from any thread."""
+        self._servers_lock = threading.Lock()
 
     def close(self) -> None:
         super().close()
@@ -262,37 +281,72 @@ class Link(_Endpoint):
         self._publisher(k.valves_cmd, realtime, express=True)
         self._publisher(k.telemetry_state, zenoh.Priority.DATA, express=False)
         self._publisher(k.telemetry_events, zenoh.Priority.DATA_HIGH, express=False)
-        self._token(k.alive_server)
-
-    def serve_info(self, info: dict[str, Any]) -> None:
-        """Answer queries on `sopra/<robot>/info` with `info` as JSON: how to reach this
-        server's page and API, for the landing pages of the others (`robots`)."""
-        payload = json.dumps(info).encode()
-        key = self.keys.info
-        queryable = self._require_session().declare_queryable(
-            key, lambda query: query.reply(key, payload)
+        # Answering before the token is up: whoever sees the token can ask at once.
+        self._entities.append(
+            self._require_session().declare_queryable(
+                k.info, lambda query: query.reply(k.info, self._info)
+            )
         )
-        self._entities.append(queryable)
+        self._token(k.alive_server)
+        self._watch_servers()
 
-    def robots(self, timeout_s: float = 0.5) -> dict[str, dict[str, Any]]:
-        """Every robot whose server is alive on the network → its `serve_info` ({} when it
-        did not answer within `timeout_s`). Blocks up to twice `timeout_s`: call it off the
-        loop thread."""
-        session = self._require_session()
-        robots: dict[str, dict[str, Any]] = {}
-        for reply in session.liveliness().get(ALL_SERVERS_ALIVE, timeout=timeout_s):
-            if reply.ok is not None and (robot := robot_of_key(str(reply.ok.key_expr))):
-                robots[robot] = {}
-        for reply in session.get(ALL_INFO, timeout=timeout_s):
-            if reply.ok is None or (robot := robot_of_key(str(reply.ok.key_expr))) is None:
-                continue
+    def robots(self) -> dict[str, dict[str, Any]]:
+        """Every robot whose server is alive on the network → the `info` it was given ({} until it
+        answered). Kept from liveliness as servers come and go, so it never blocks; a server
+        that has not answered within `INFO_TIMEOUT_S` is asked again. Any thread may call it."""
+        now = time.monotonic()
+        with self._servers_lock:
+            servers = sorted(self._servers.items())
+        for robot, server in servers:
+            if server.info is None and now - server.asked_at > INFO_TIMEOUT_S:
+                self._ask_info(robot, server)
+        return {robot: dict(server.info or {}) for robot, server in servers}
+
+    def _watch_servers(self) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
+            robot = robot_of_key(str(sample.key_expr))
+            if robot is None or self._closing:
+                return
+            try:
+                self._call(self._server_changed, robot, sample.kind == zenoh.SampleKind.PUT)
+            except RuntimeError as e:  # the loop is closed
+                _log.debug("dropped a server's liveliness change: %s", e)
+
+        liveliness = self._require_session().liveliness()
+        self._entities.append(
+            liveliness.declare_subscriber(ALL_SERVERS_ALIVE, on_sample, history=True)
+        )
+
+    def _server_changed(self, robot: str, alive: bool) -> None:
+        if self._closing:
+            return
+        with self._servers_lock:
+            if not alive:
+                self._servers.pop(robot, None)
+                return
+            if robot in self._servers:
+                return
+            self._servers[robot] = server = _Server()
+        self._ask_info(robot, server)
+
+    def _ask_info(self, robot: str, server: "_Server") -> None:
+        """Ask `robot`'s server for its `info` without waiting; the answer, on a Zenoh
+        thread, is kept if that server is still the one up (not one since restarted)."""
+        server.asked_at = time.monotonic()
+        key = Keys(robot).info
+
+        def on_reply(reply: zenoh.Reply) -> None:  # on a Zenoh thread
+            if reply.ok is None or self._closing:
+                return
             try:
                 info = json.loads(reply.ok.payload.to_bytes())
             except ValueError:
-                continue
-            if robot in robots and isinstance(info, dict):
-                robots[robot] = info
-        return dict(sorted(robots.items()))
+                return
+            with self._servers_lock:
+                if self._servers.get(robot) is server and isinstance(info, dict):
+                    server.info = info
+
+        self._require_session().get(key, on_reply, timeout=INFO_TIMEOUT_S)
 
     def _call(self, fn: Callable[..., None], *args: Any) -> None:
         self._loop.call_soon_threadsafe(fn, *args)

@@ -583,3 +583,64 @@ def test_robots_do_not_cross_talk(endpoint: str, closing: Closer) -> None:
         assert not link.valves_alive and link.latest_mocap is None
 
     asyncio.run(main())
+
+
+def test_robots_follow_the_servers_liveliness_and_never_wait_for_an_answer(
+    endpoint: str, closing: Closer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`Link.robots()` lists every server whose token is up, with its `info` once it
+    answered. A server slow to answer is listed without it and the call does not wait for
+    it; one that has not answered in `INFO_TIMEOUT_S` is asked again; a server that closes
+    leaves the list."""
+    monkeypatch.setattr("hw.link.INFO_TIMEOUT_S", 2.0)
+    answer_after_s = 1.0
+
+    async def until(cond: Callable[[], bool], what: str) -> None:
+        deadline = time.monotonic() + 30
+        while not cond():
+            assert time.monotonic() < deadline, what
+            await asyncio.sleep(0.05)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        link = Link(ZenohSettings.server(endpoint), KEYS, N, loop, info={"api_port": 8000})
+        closing(link)
+        link.start()
+        other = Link(ZenohSettings.bridge(endpoint), Keys("arm1"), N, loop, info={"api_port": 8001})
+        closing(other)
+        other.start()
+        await until(
+            lambda: link.robots() == {KEYS.robot: {"api_port": 8000}, "arm1": {"api_port": 8001}},
+            f"both servers with their info: {link.robots()}",
+        )
+
+        def answer(query: zenoh.Query) -> None:  # a server that takes a while
+            time.sleep(answer_after_s)
+            query.reply(Keys("slow").info, b'{"api_port": 8002}')
+
+        slow = open_session(ZenohSettings.bridge(endpoint))
+        closing(slow)
+        kept = [slow.declare_queryable(Keys("slow").info, answer)]  # undeclared when dropped
+        kept.append(slow.liveliness().declare_token(Keys("slow").alive_server))
+        await until(lambda: "slow" in link.robots(), "the slow server's token")
+        t0 = time.monotonic()
+        assert link.robots()["slow"] == {}
+        assert time.monotonic() - t0 < answer_after_s  # the call did not wait for the answer
+        await until(lambda: link.robots()["slow"] == {"api_port": 8002}, "the slow answer")
+
+        # A server that answers nothing at first, then answers: it is asked again.
+        mute = open_session(ZenohSettings.bridge(endpoint))
+        closing(mute)
+        kept.append(mute.liveliness().declare_token(Keys("mute").alive_server))
+        await until(lambda: "mute" in link.robots(), "the mute server's token")
+        reply = b'{"api_port": 8003}'
+        kept.append(mute.declare_queryable(Keys("mute").info, lambda q: q.reply(q.key_expr, reply)))
+        await until(lambda: link.robots()["mute"] == {"api_port": 8003}, "asked again")
+
+        other.close()
+        await until(lambda: "arm1" not in link.robots(), "arm1 leaves when it closes")
+        mute.close()
+        slow.close()
+        await until(lambda: set(link.robots()) == {KEYS.robot}, "only this server is left")
+
+    asyncio.run(main())

@@ -51,9 +51,9 @@ def tip(api: str) -> np.ndarray:
 def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
     """arm0 is sent to a target 6 cm away; arm1 holds. On the wire (a plain Zenoh
     subscriber on the router): each robot's valve commands come from one sender only (its
-    seq strictly increases) and arm1's keep its holding pressures; arm1's tip does not move.
-    Each server's `GET /api/robots` lists both; `sopra monitor --json` through the router
-    lists both robots with their telemetry."""
+    seq strictly increases) and arm1's keep its holding pressures (their mean); arm1's tip
+    does not move. Each server's `GET /api/robots` lists both; `sopra monitor --json`
+    through the router lists both robots with their telemetry."""
     router_endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(tmp_path / "router.log", router_endpoint)
     servers: dict[str, ServeProcess] = {}
@@ -95,7 +95,7 @@ def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
         while np.linalg.norm(tip(servers["arm0"].api) - target) > 0.005:
             assert time.monotonic() < deadline, "arm0 did not reach its target"
             time.sleep(0.2)
-        time.sleep(0.5)
+        time.sleep(1.0)
         assert np.linalg.norm(tip(servers["arm1"].api) - home["arm1"]) < 0.005
         sub.undeclare()
         with lock:
@@ -105,13 +105,23 @@ def test_two_robots_on_one_router_never_cross(tmp_path: Path) -> None:
             seqs = [seq for seq, _ in stream]
             assert all(b > a for a, b in itertools.pairwise(seqs)), f"{robot}: two senders"
             assert len(stream) > 200
-        arm0_moved = np.abs(np.subtract(seen["arm0"][-1][1], seen["arm0"][before["arm0"]][1])).max()
-        arm1 = np.array([p for _, p in seen["arm1"][before["arm1"] :]])
+
+        # Holding, a controller's command jitters with the mocap noise (over 15 kPa peak to
+        # peak on one channel here), so each robot's mean command over its last 150 (0.75 s)
+        # is compared with its mean over the 150 before arm0 was sent.
+        def moved_pa(robot: str) -> float:
+            n = min(150, before[robot])
+            assert n >= 50, f"{robot}: {before[robot]} commands in the first second"
+            pressures = np.array([p for _, p in seen[robot]])
+            was = pressures[before[robot] - n : before[robot]].mean(axis=0)
+            return float(np.abs(pressures[-n:].mean(axis=0) - was).max())
+
+        arm0_moved, arm1_moved = moved_pa("arm0"), moved_pa("arm1")
         print(
-            f"\narm0's command changed by up to {arm0_moved / 1e3:.1f} kPa; arm1's stayed within "
-            f"{np.ptp(arm1, axis=0).max() / 1e3:.2f} kPa over {len(arm1)} commands"
+            f"\narm0's mean command moved by up to {arm0_moved / 1e3:.1f} kPa, arm1's by "
+            f"{arm1_moved / 1e3:.2f} kPa"
         )
-        assert arm0_moved > 5000.0 and np.ptp(arm1, axis=0).max() < 0.5 * arm0_moved
+        assert arm0_moved > 5000.0 and arm1_moved < 0.5 * arm0_moved
 
         # Each server's GET /api/robots lists both, with how to reach the other's page.
         listed = httpx.get(f"{servers['arm0'].api}/api/robots", timeout=10).json()["robots"]

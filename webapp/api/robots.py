@@ -45,7 +45,7 @@ async def robots(runtime: RuntimeDep) -> RobotListPublic:
     """Every robot with a live server on the network (this one included), from Zenoh
     liveliness; each with the hosts and ports its server gave (none when it did not
     answer in time) and whether it runs on this server's machine."""
-    found = dict(await runtime.robots())
+    found = runtime.robots()
     this = runtime.settings.robot
     found[this] = runtime.reach_info()
     here = machine_id()

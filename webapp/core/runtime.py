@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
-import math
 import threading
 import time
 from collections import deque
@@ -59,10 +58,6 @@ BRIDGE_SETS: tuple[tuple[str, ...], ...] = (
 )
 """What `sopra serve --bridges` may start: the simulator, the hardware emulator with both real
 bridges, the real bridges (both or one), or nothing (bridges started elsewhere)."""
-
-
-ROBOTS_CACHE_S = 2.0
-"""`Runtime.robots` asks the network at most this often [s] (each ask takes up to 1 s)."""
 
 
 @dataclass(frozen=True)
@@ -169,8 +164,6 @@ class Runtime:
         self.recorder = Recorder()
         """Records commands, wire traffic and events (idle until the composition root
         starts it)."""
-        self._robots_lock = asyncio.Lock()
-        self._robots_cache: tuple[float, dict[str, dict[str, Any]]] = (-math.inf, {})
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -199,11 +192,11 @@ class Runtime:
                 on_alive=self._on_alive,
                 on_mocap=lambda frame, _t: self.recorder.record("mocap/frame", frame),
                 on_valve_state=lambda state, _t: self.recorder.record("valves/state", state),
+                info=self.reach_info(),
             )
             # Zenoh's threads start with the first session: they inherit FIFO below the loop.
             with spawning_at(enabled=self.settings.realtime) as link_scheduling:
                 self.link.start()
-            self.link.serve_info(self.reach_info())
             controller = Controller(self.robot)
             self.control = ControlLoop(
                 controller,
@@ -293,18 +286,11 @@ class Runtime:
             "token_required": s.token is not None,
         }
 
-    async def robots(self) -> dict[str, dict[str, Any]]:
-        """Every robot whose server is alive on the network, with its `reach_info`; asked
-        of the network at most every `ROBOTS_CACHE_S` (one request at a time)."""
+    def robots(self) -> dict[str, dict[str, Any]]:
+        """Every robot whose server is alive on the network, with its `reach_info` ({} until
+        it answered); `Link.robots`, which never blocks."""
         link = self.link
-        if link is None or not link.is_open:
-            return {}
-        async with self._robots_lock:
-            cached_at, cached = self._robots_cache
-            if time.monotonic() - cached_at > ROBOTS_CACHE_S:
-                cached = await asyncio.to_thread(link.robots)
-                self._robots_cache = (time.monotonic(), cached)
-            return cached
+        return link.robots() if link is not None and link.is_open else {}
 
     def event(self, kind: str, detail: str, **data: Any) -> None:
         """Record and publish a `telemetry/events` message (on the main loop's thread)."""
