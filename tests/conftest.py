@@ -2,8 +2,10 @@
 puts it there when it loads this file), so test modules and conftests anywhere below import
 the shared helpers as `sopra_test_support`."""
 
+import gc
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -45,6 +47,32 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     from webapp.core.collector import freeze_imported_heap
 
     freeze_imported_heap()
+
+
+_collecting = [0]
+"""Collections under way (a collection paused in a finalizer on another thread counts)."""
+
+
+def _count_collections(phase: str, _info: dict[str, Any]) -> None:
+    _collecting[0] += 1 if phase == "start" else -1
+
+
+gc.callbacks.append(_count_collections)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _young_heap_per_module() -> None:
+    """Collect, then freeze what the earlier modules left, before a module's fixtures start.
+
+    What the tests keep alive grows through the session (reports, hypothesis' data): in a
+    full suite on a loaded 2-core VM, full collections stopped the in-process servers for
+    up to 0.4 s, which vents their bridges and latches stale mocap. Frozen, those objects
+    are never walked again. Skipped while a collection is under way on another thread: the
+    freeze would take objects from under it (webapp/core/collector.py)."""
+    if _collecting[0] == 0:
+        gc.collect()
+        if _collecting[0] == 0:
+            gc.freeze()
 
 
 @pytest.fixture(scope="session", autouse=True)
