@@ -66,8 +66,10 @@ def test_monitor_reports_rates_of_bridge_and_server() -> None:
             stderr=subprocess.PIPE,
         )
         try:
+            # Published until the monitor ends: its start-up alone can take seconds on a
+            # loaded machine, and its 3 s window starts after that.
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 6:
+            while time.monotonic() - t0 < 90:  # under the 120 s cap
                 link.publish_telemetry(
                     TelemetryState(
                         t_ns=time.time_ns(),

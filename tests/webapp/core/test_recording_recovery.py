@@ -77,7 +77,8 @@ def test_a_killed_recording_opens_in_a_seeking_reader_after_recovery(tmp_path: P
     """kill -9 mid-recording (files rotating every second): the newest file has no index
     and the seeking reader refuses it; after `recover_directory` every file opens in the
     seeking reader with ≥ 99 % of the messages the linear reader found before, in order,
-    with statistics and chunk indexes, and nothing was written twice."""
+    with statistics and chunk indexes (if it holds any message), and nothing was written
+    twice."""
     files = crashed_recording(tmp_path, 3.5, rotate_s=1.0)
     assert len(files) >= 3
     linear = {p: [(m.channel, m.seq) for m in read_recording(p)] for p in files}
@@ -96,7 +97,8 @@ def test_a_killed_recording_opens_in_a_seeking_reader_after_recovery(tmp_path: P
             reader = make_reader(f)
             summary = reader.get_summary()
             assert summary is not None and summary.statistics is not None
-            assert summary.chunk_indexes, path
+            # A file the kill cut before its first chunk holds no message, so no index.
+            assert summary.chunk_indexes or not linear[path], path
             messages = reader.iter_messages(log_time_order=False)
             got = [(channel_of(c.topic), m.sequence) for _s, c, m in messages]
             assert summary.statistics.message_count == len(got)
