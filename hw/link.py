@@ -211,7 +211,9 @@ class _Endpoint:
 class _Server:
     """Another server, as `Link.robots` keeps it: its answer and when it was asked."""
 
-    def __init__(self) -> None:
+    def __init__(self, key: str) -> None:
+        self.key = key
+        """Its `sopra/<robot>/info`."""
         self.info: dict[str, Any] | None = None
         self.asked_at = 0.0
         """When its `info` was last asked for (time.monotonic) [s]."""
@@ -320,20 +322,23 @@ class Link(_Endpoint):
     def _server_changed(self, robot: str, alive: bool) -> None:
         if self._closing:
             return
+        try:
+            key = Keys(robot).info
+        except ValueError:  # not a robot id this server could use: not listed
+            return
         with self._servers_lock:
             if not alive:
                 self._servers.pop(robot, None)
                 return
             if robot in self._servers:
                 return
-            self._servers[robot] = server = _Server()
+            self._servers[robot] = server = _Server(key)
         self._ask_info(robot, server)
 
     def _ask_info(self, robot: str, server: "_Server") -> None:
         """Ask `robot`'s server for its `info` without waiting; the answer, on a Zenoh
         thread, is kept if that server is still the one up (not one since restarted)."""
         server.asked_at = time.monotonic()
-        key = Keys(robot).info
 
         def on_reply(reply: zenoh.Reply) -> None:  # on a Zenoh thread
             if reply.ok is None or self._closing:
@@ -346,7 +351,13 @@ class Link(_Endpoint):
                 if self._servers.get(robot) is server and isinstance(info, dict):
                     server.info = info
 
-        self._require_session().get(key, on_reply, timeout=INFO_TIMEOUT_S)
+        session = self._session
+        if session is None:  # closed meanwhile
+            return
+        try:
+            session.get(server.key, on_reply, timeout=INFO_TIMEOUT_S)
+        except zenoh.ZError as e:  # the session is closing: asked again at the next call
+            _log.debug("could not ask %s for its info: %s", robot, e)
 
     def _call(self, fn: Callable[..., None], *args: Any) -> None:
         self._loop.call_soon_threadsafe(fn, *args)

@@ -590,8 +590,8 @@ def test_robots_follow_the_servers_liveliness_and_never_wait_for_an_answer(
 ) -> None:
     """`Link.robots()` lists every server whose token is up, with its `info` once it
     answered. A server slow to answer is listed without it and the call does not wait for
-    it; one that has not answered in `INFO_TIMEOUT_S` is asked again; a server that closes
-    leaves the list."""
+    it; one that has not answered in `INFO_TIMEOUT_S` is asked again; a token of an unusable
+    robot id is not listed; a server that closes leaves the list."""
     monkeypatch.setattr("hw.link.INFO_TIMEOUT_S", 2.0)
     answer_after_s = 1.0
 
@@ -628,11 +628,14 @@ def test_robots_follow_the_servers_liveliness_and_never_wait_for_an_answer(
         assert time.monotonic() - t0 < answer_after_s  # the call did not wait for the answer
         await until(lambda: link.robots()["slow"] == {"api_port": 8002}, "the slow answer")
 
-        # A server that answers nothing at first, then answers: it is asked again.
+        # A server that answers nothing at first, then answers: it is asked again. Before
+        # it, a token whose robot id no server could use (a space): never listed.
         mute = open_session(ZenohSettings.bridge(endpoint))
         closing(mute)
+        kept.append(mute.liveliness().declare_token("sopra/bad id/alive/server"))
         kept.append(mute.liveliness().declare_token(Keys("mute").alive_server))
         await until(lambda: "mute" in link.robots(), "the mute server's token")
+        assert "bad id" not in link.robots()
         reply = b'{"api_port": 8003}'
         kept.append(mute.declare_queryable(Keys("mute").info, lambda q: q.reply(q.key_expr, reply)))
         await until(lambda: link.robots()["mute"] == {"api_port": 8003}, "asked again")

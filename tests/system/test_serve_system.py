@@ -108,9 +108,24 @@ def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) ->
     """The 3D view loads in headless Chromium and the screenshot is not blank."""
     from PIL import Image
 
+    timed_out: list[int] = []
+
     def screenshot(attempt: int) -> tuple[int, float]:
         shot = tmp_path / f"viewer{attempt}.png"
         profile = tempfile.mkdtemp()
+        try:
+            run_chromium(shot, profile)
+        except subprocess.TimeoutExpired:
+            print(f"\nviewer screenshot {attempt}: chromium had written none after 300 s")
+            timed_out.append(attempt)
+            return 0, 0.0
+        assert shot.exists(), "chromium wrote no screenshot"
+        image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
+        colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
+        print(f"\nviewer screenshot {attempt}: {colours} colours, std {image.std():.1f}")
+        return colours, float(image.std())
+
+    def run_chromium(shot: Path, profile: str) -> None:
         subprocess.run(
             [
                 CHROMIUM,
@@ -133,19 +148,16 @@ def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) ->
             timeout=300,
             env={**os.environ, "HOME": profile},
         )
-        assert shot.exists(), "chromium wrote no screenshot"
-        image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
-        colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
-        print(f"\nviewer screenshot {attempt}: {colours} colours, std {image.std():.1f}")
-        return colours, float(image.std())
 
     # Not blank: many distinct colours and real contrast, not one flat background. On a
     # loaded machine software GL may not have drawn the whole scene in the time budget
-    # (once: 9.97 against ~26 here), so a second screenshot is allowed.
+    # (once: 9.97 against ~26 here), and once, beside two CPU hogs, its run had written no
+    # screenshot after 300 s; so a second screenshot is allowed.
     for attempt in (1, 2):
         colours, std = screenshot(attempt)
         if colours > 200 and std > 10.0:
             break
+    assert timed_out != [1, 2], "chromium wrote no screenshot in 300 s, twice"
     assert colours > 200, f"only {colours} colours: the page looks blank"
     assert std > 10.0, f"contrast {std:.1f}: the scene looks empty"
 
