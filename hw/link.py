@@ -189,11 +189,14 @@ class _Endpoint:
 
         self._entities.append(self._require_session().declare_subscriber(key, on_sample))
 
-    def _watch(self, key: str, on_change: Callable[[bool], None]) -> None:
+    def _watch(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """Liveliness of the tokens matching `key`: on_change(token key, alive), on a Zenoh
+        thread."""
+
         def on_sample(sample: zenoh.Sample) -> None:
             if not self._closing:
                 try:
-                    on_change(sample.kind == zenoh.SampleKind.PUT)
+                    on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
                 except Exception as e:
                     _log.debug("dropped a liveliness change on %s: %s", key, e)
 
@@ -278,8 +281,8 @@ class Link(_Endpoint):
         self._subscribe(
             k.valves_state, lambda b: decode_valve_state(b, n), self._handoff(self._got_state)
         )
-        self._watch(k.alive_valves, lambda alive: self._call(self._set_alive, "valves", alive))
-        self._watch(k.alive_mocap, lambda alive: self._call(self._set_alive, "mocap", alive))
+        self._watch(k.alive_valves, lambda _k, alive: self._call(self._set_alive, "valves", alive))
+        self._watch(k.alive_mocap, lambda _k, alive: self._call(self._set_alive, "mocap", alive))
         self._publisher(k.valves_cmd, realtime, express=True)
         self._publisher(k.telemetry_state, zenoh.Priority.DATA, express=False)
         self._publisher(k.telemetry_events, zenoh.Priority.DATA_HIGH, express=False)
@@ -290,7 +293,7 @@ class Link(_Endpoint):
             )
         )
         self._token(k.alive_server)
-        self._watch_servers()
+        self._watch(ALL_SERVERS_ALIVE, lambda key, up: self._call(self._server_changed, key, up))
 
     def robots(self) -> dict[str, dict[str, Any]]:
         """Every robot whose server is alive on the network → the `info` it was given ({} until it
@@ -304,23 +307,9 @@ class Link(_Endpoint):
                 self._ask_info(robot, server)
         return {robot: dict(server.info or {}) for robot, server in servers}
 
-    def _watch_servers(self) -> None:
-        def on_sample(sample: zenoh.Sample) -> None:  # on a Zenoh thread
-            robot = robot_of_key(str(sample.key_expr))
-            if robot is None or self._closing:
-                return
-            try:
-                self._call(self._server_changed, robot, sample.kind == zenoh.SampleKind.PUT)
-            except RuntimeError as e:  # the loop is closed
-                _log.debug("dropped a server's liveliness change: %s", e)
-
-        liveliness = self._require_session().liveliness()
-        self._entities.append(
-            liveliness.declare_subscriber(ALL_SERVERS_ALIVE, on_sample, history=True)
-        )
-
-    def _server_changed(self, robot: str, alive: bool) -> None:
-        if self._closing:
+    def _server_changed(self, token_key: str, alive: bool) -> None:
+        robot = robot_of_key(token_key)
+        if self._closing or robot is None:
             return
         try:
             key = Keys(robot).info
