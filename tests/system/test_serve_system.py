@@ -3,9 +3,9 @@ loading the 3D view, and a pick-and-place scripted over REST."""
 
 from __future__ import annotations
 
+import io
 import math
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -18,10 +18,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from headless_chromium import CHROMIUM, NO_CHROMIUM, HeadlessChromium
 from sopra_test_support import process_running
 
 ROOT = Path(__file__).resolve().parents[2]
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+SCENE_WAIT_S = 400.0
+"""How long the browser test waits for the scene to show [s]."""
 
 
 def _free_port() -> int:
@@ -100,66 +102,35 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
 
 
 @pytest.mark.browser
-@pytest.mark.timeout(700)  # two Chromium runs of up to 300 s each on a slow machine
-@pytest.mark.skipif(
-    CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
-)
+@pytest.mark.timeout(700)  # a starved machine's software GL may take minutes to draw
+@pytest.mark.skipif(CHROMIUM is None, reason=NO_CHROMIUM)
 def test_headless_chromium_renders_the_viewer(served: Served, tmp_path: Path) -> None:
-    """The 3D view loads in headless Chromium and the screenshot is not blank."""
+    """The 3D view loads in headless Chromium and its screenshot is not blank."""
     from PIL import Image
 
-    timed_out: list[int] = []
-
-    def screenshot(attempt: int) -> tuple[int, float]:
-        shot = tmp_path / f"viewer{attempt}.png"
-        profile = tempfile.mkdtemp()
-        try:
-            run_chromium(shot, profile)
-        except subprocess.TimeoutExpired:
-            print(f"\nviewer screenshot {attempt}: chromium had written none after 300 s")
-            timed_out.append(attempt)
-            return 0, 0.0
-        assert shot.exists(), "chromium wrote no screenshot"
-        image = np.asarray(Image.open(shot).convert("RGB"), dtype=float)
-        colours = len(np.unique(image.reshape(-1, 3).astype(int), axis=0))
-        print(f"\nviewer screenshot {attempt}: {colours} colours, std {image.std():.1f}")
-        return colours, float(image.std())
-
-    def run_chromium(shot: Path, profile: str) -> None:
-        subprocess.run(
-            [
-                CHROMIUM,
-                "--headless",
-                "--no-sandbox",
-                "--use-gl=swiftshader",
-                "--enable-unsafe-swiftshader",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                "--no-first-run",
-                f"--user-data-dir={profile}",
-                "--window-size=1280,800",
-                "--virtual-time-budget=15000",
-                f"--screenshot={shot}",
-                served.viewer,
-            ],
-            capture_output=True,
-            # Idle, ~15 s; software GL starved by other processes took over 120 s.
-            timeout=300,
-            env={**os.environ, "HOME": profile},
-        )
-
-    # Not blank: many distinct colours and real contrast, not one flat background. On a
-    # loaded machine software GL may not have drawn the whole scene in the time budget
-    # (once: 9.97 against ~26 here), and once, beside two CPU hogs, its run had written no
-    # screenshot after 300 s; so a second screenshot is allowed.
-    for attempt in (1, 2):
-        colours, std = screenshot(attempt)
-        if colours > 200 and std > 10.0:
-            break
-    assert timed_out != [1, 2], "chromium wrote no screenshot in 300 s, twice"
-    assert colours > 200, f"only {colours} colours: the page looks blank"
-    assert std > 10.0, f"contrast {std:.1f}: the scene looks empty"
+    # The 3D view left of the panel and below the software-GL notice, where the camera
+    # frames the arm on its table. Drawn, it had ~5 000 colours and std ~63 here; before the
+    # scene came (the panel alone) 143 and 3.9; while viser faded it in (~30 s beside two CPU
+    # hogs) 2 500 and 27. Screenshots are taken until the scene shows, for as long as a user
+    # would wait at a page on a starved machine.
+    with HeadlessChromium(served.viewer) as browser:
+        deadline = time.monotonic() + SCENE_WAIT_S
+        shots = 0
+        while True:
+            png = browser.screenshot_png()
+            shots += 1
+            image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=float)
+            h, w, _ = image.shape
+            view = image[h // 4 : h * 9 // 10, w // 4 : w * 18 // 25]
+            colours = len(np.unique(view.reshape(-1, 3).astype(int), axis=0))
+            std = float(view.std())
+            if (colours > 1000 and std > 40.0) or time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
+    (tmp_path / "viewer.png").write_bytes(png)
+    print(f"\nviewer screenshot {shots}: the 3D view has {colours} colours, std {std:.1f}")
+    assert colours > 1000, f"{colours} colours after {SCENE_WAIT_S} s: the 3D view looks blank"
+    assert std > 40.0, f"contrast {std:.1f} after {SCENE_WAIT_S} s: the scene looks empty"
 
 
 @pytest.mark.timeout(400)  # idle ~15 s; a starved machine runs the motion slower
