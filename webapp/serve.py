@@ -4,6 +4,8 @@ runs its own thread. By default `sopra bridge sim` runs as a child process, so t
 always crosses the same wire as real hardware. Under `--data-dir`: the recordings (MCAP,
 `webapp.core.recording`) and the task store (SQLite, `webapp.core.task_store`).
 
+A bridge child that exits is started again (`webapp.core.bridges.BridgeChildren`).
+
 SIGINT / SIGTERM: uvicorn stops accepting, the running task is interrupted (the arm holds),
 the viewer and the child stop, the Zenoh session closes; ports are free afterwards.
 """
@@ -15,7 +17,6 @@ import contextlib
 import signal
 import socket
 import sqlite3
-import subprocess
 from collections.abc import Callable
 from typing import Any
 
@@ -24,7 +25,7 @@ import uvicorn
 from control.description import RobotDescription
 from hw.session import SessionError
 from webapp.core.access import is_loopback
-from webapp.core.bridges import describe_bridges, start_bridges, stop_children
+from webapp.core.bridges import BridgeChildren, describe_bridges, start_bridges
 from webapp.core.recording_recovery import Recovery, recover_directory
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import TaskRunner
@@ -91,6 +92,21 @@ def open_data_dir(settings: ServeSettings, runtime: Runtime) -> TaskStore:
         ) from None
 
 
+CHILD_CHECK_S = 1.0
+"""How often `sopra serve` looks for a bridge child that exited [s]."""
+
+
+async def _watch_children(
+    children: BridgeChildren, runtime: Runtime, say: Callable[[str], None]
+) -> None:
+    """Start again each bridge child that exits, with an event and a line on the console."""
+    while True:
+        await asyncio.sleep(CHILD_CHECK_S)
+        for line in children.check():
+            runtime.event("link", line)
+            say(f"sopra serve: {line}")
+
+
 async def serve(
     settings: ServeSettings,
     description: RobotDescription,
@@ -116,7 +132,8 @@ async def serve(
     runner = TaskRunner(runtime, store)
     runtime.tasks = runner
     viewer: Viewer | None = None
-    children: list[subprocess.Popen[bytes]] = []
+    children: BridgeChildren | None = None
+    watch_task: asyncio.Task[None] | None = None
     runner_task: asyncio.Task[None] | None = None
     api_task: asyncio.Task[None] | None = None
     server: _Server | None = None
@@ -138,6 +155,7 @@ async def serve(
             runtime.event(kind, line)
         runner_task = asyncio.create_task(runner.run(), name="task-runner")
         children = start_bridges(settings)
+        watch_task = asyncio.create_task(_watch_children(children, runtime, say), name="bridges")
         server = _Server(
             uvicorn.Config(
                 app, host=settings.host, port=settings.api_port, log_level="warning", lifespan="on"
@@ -163,6 +181,8 @@ async def serve(
         await asyncio.wait({stop_wait, api_task}, return_when=asyncio.FIRST_COMPLETED)
         stop_wait.cancel()
     finally:
+        if watch_task is not None:
+            watch_task.cancel()  # no restarts while everything stops
         if server is not None and api_task is not None:
             if app is not None:
                 close_streams(app)  # uvicorn waits for open responses, SSE streams included
@@ -178,7 +198,8 @@ async def serve(
         await runtime.stop()
         await loop.run_in_executor(None, runtime.recorder.close)
         store.close()
-        await loop.run_in_executor(None, stop_children, children)
+        if children is not None:
+            await loop.run_in_executor(None, children.stop)
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
     say("sopra serve: stopped")

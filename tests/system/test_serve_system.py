@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 from headless_chromium import CHROMIUM, NO_CHROMIUM, HeadlessChromium
-from sopra_test_support import process_running
+from sopra_test_support import ServeProcess, process_running, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENE_WAIT_S = 400.0
@@ -246,3 +246,47 @@ def test_kill9_of_the_server_ends_its_simulator_too() -> None:
             proc.wait()
         if bridge is not None and process_running(bridge):
             os.kill(bridge, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the child")
+@pytest.mark.timeout(400)
+def test_a_simulator_that_dies_is_started_again_and_the_arm_stays_vented_until_reset(
+    tmp_path: Path,
+) -> None:
+    """kill -9 of `sopra serve`'s simulator: the server starts another, says so in its event
+    log and on its console, keeps every channel vented while the valve bridge's loss is
+    latched, and holds the arm again after POST /api/reset."""
+    served = ServeProcess(tmp_path / "data", "restarttest", tmp_path / "serve.log")
+    client = httpx.Client(base_url=served.api, timeout=10)
+    try:
+        served.wait_live()
+        (first,) = _children(served.proc.pid)
+        os.kill(first, signal.SIGKILL)
+
+        def restarted() -> list[str]:
+            events = client.get("/api/telemetry/events").json()["events"]
+            return [e["detail"] for e in events if "started it again" in e["detail"]]
+
+        (line,) = wait_for(restarted, 60, "the simulator's restart in the event log", 0.5)
+        (second,) = _children(served.proc.pid)
+        assert second != first
+        assert line == (
+            f"sopra bridge sim exited (code -9); started it again (restart 1, pid {second})"
+        )
+        assert f"sopra serve: {line}" in served.output()
+
+        def vented_with_mocap() -> dict[str, object] | None:
+            state = client.get("/api/state").json()
+            health = client.get("/api/health").json()
+            return state if health["mocap_alive"] and not health["missing_bridges"] else None
+
+        state = wait_for(vented_with_mocap, 120, "the new simulator's mocap and valves", 0.5)
+        assert state["mode"] == "safe"
+        assert any(f.startswith("valve bridge lost") for f in state["faults"])
+        assert state["pressure_pa"] and all(p == 0.0 for p in state["pressure_pa"])
+        assert client.post("/api/reset").status_code == 200
+        served.wait_live(60)
+        assert client.get("/api/state").json()["mode"] == "holding"
+    finally:
+        client.close()
+        served.stop()

@@ -8,11 +8,15 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 from webapp.core.runtime import ServeSettings
 
 CHILD_STOP_S = 3.0
 """How long a child may take to stop on SIGTERM before it is killed [s]."""
+RESTART_EVERY_S = 5.0
+"""A child that exits is started again, but no sooner than this after its last start: one
+that fails at once restarts every few seconds, not in a tight loop [s]."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -62,10 +66,51 @@ def bridge_commands(settings: ServeSettings, parent_pid: int) -> list[list[str]]
     ]
 
 
-def start_bridges(settings: ServeSettings) -> list[subprocess.Popen[bytes]]:
-    """Start the bridge children. Linux signals a child when the *thread* that started it
-    ends: call this from the thread that serves to the end."""
-    return [subprocess.Popen(cmd) for cmd in bridge_commands(settings, os.getpid())]
+class BridgeChildren:
+    """The bridge children of `sopra serve`, each started again when it exits on its own.
+
+    Linux signals a child when the *thread* that started it ends: create, `check` and
+    restart them from the thread that serves to the end. A restarted valve bridge starts
+    vented and the server has latched its loss, so the arm stays vented until
+    POST /api/reset (docs/architecture.md, "Processes and threads")."""
+
+    def __init__(self, commands: list[list[str]], restart_every_s: float = RESTART_EVERY_S) -> None:
+        self.commands = commands
+        self.restart_every_s = restart_every_s
+        self.procs = [subprocess.Popen(cmd) for cmd in commands]
+        self._started_s = [time.monotonic()] * len(commands)
+        self.restarts = [0] * len(commands)
+
+    @staticmethod
+    def name(command: list[str]) -> str:
+        """`sopra bridge <kind>` of a command from `bridge_commands`."""
+        return f"sopra bridge {command[4]}"
+
+    def check(self) -> list[str]:
+        """Start again each child that has exited (at most once per `restart_every_s`); a
+        line for the event log for each."""
+        lines = []
+        for i, proc in enumerate(self.procs):
+            code = proc.poll()
+            if code is None or time.monotonic() - self._started_s[i] < self.restart_every_s:
+                continue
+            self.procs[i] = subprocess.Popen(self.commands[i])
+            self._started_s[i] = time.monotonic()
+            self.restarts[i] += 1
+            lines.append(
+                f"{self.name(self.commands[i])} exited (code {code}); started it again "
+                f"(restart {self.restarts[i]}, pid {self.procs[i].pid})"
+            )
+        return lines
+
+    def stop(self) -> None:
+        """`stop_children` of the current children."""
+        stop_children(self.procs)
+
+
+def start_bridges(settings: ServeSettings) -> BridgeChildren:
+    """Start the bridge children (see `BridgeChildren` for the thread to call it from)."""
+    return BridgeChildren(bridge_commands(settings, os.getpid()))
 
 
 def describe_bridges(bridges: tuple[str, ...]) -> str:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from sopra_test_support import BridgeProcess
 
-from webapp.core.bridges import bridge_commands, describe_bridges
+from webapp.core.bridges import BridgeChildren, bridge_commands, describe_bridges
 from webapp.core.runtime import BRIDGE_SETS, ServeSettings
 from webapp.core.scheduling import BRIDGE_PRIORITY, NOT_ASKED
 
@@ -113,3 +113,28 @@ def test_a_bridge_runs_every_thread_under_the_scheduling_it_reports(
             assert policies == {os.SCHED_OTHER}
     finally:
         bridge.stop()
+
+
+def test_a_child_that_exits_is_started_again_no_more_often_than_its_interval() -> None:
+    """`BridgeChildren.check` restarts an exited child with the same argv, one line each
+    time, but not within `restart_every_s` of its last start; a running child is left
+    alone."""
+    failing = [sys.executable, "-c", "raise SystemExit(3)", "bridge", "nonesuch"]
+    running = [sys.executable, "-c", "import time; time.sleep(60)"]
+    children = BridgeChildren([failing, running], restart_every_s=3600.0)
+    try:
+        first, sleeper = children.procs
+        first.wait(60)
+        assert children.check() == []  # exited within restart_every_s of its start
+        children.restart_every_s = 0.0
+        (line,) = children.check()
+        assert children.procs[0] is not first
+        assert line == (
+            f"sopra bridge nonesuch exited (code 3); started it again "
+            f"(restart 1, pid {children.procs[0].pid})"
+        )
+        assert children.procs[0].args == failing
+        assert children.procs[1] is sleeper and sleeper.poll() is None
+    finally:
+        children.stop()
+    assert all(proc.poll() is not None for proc in children.procs)
