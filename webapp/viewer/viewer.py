@@ -183,6 +183,10 @@ class Viewer:
             "errors": self.errors,
         }
 
+    def redraw_times(self) -> list[float]:
+        """When the arm was redrawn (time.monotonic, the newest 5 000) [s]."""
+        return list(self._redraws)
+
     # --- update thread ----------------------------------------------------------------------
     def _run(self) -> None:
         period = 1.0 / self.rate_hz

@@ -7,6 +7,7 @@ Figures measured here are printed (`pytest -s` shows them).
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -24,6 +25,7 @@ from viewer_live_system import (
     port_is_free,
     target,
 )
+from viser.infra._async_message_buffer import AsyncMessageBuffer
 from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
 from webapp.core.runtime import UnreachableTargetError
@@ -151,19 +153,20 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     second above it; each redraw is one vertex buffer per mesh (no mesh is sent anew). The
     initial camera looks at the arm from about 0.6 m.
 
-    The lower bound is taken of what this machine let through in the same seconds: the ticks
-    that had new telemetry to show (the viewer's `redraws + skipped_invisible`), and the
-    websocket frames the browser received (viser sends one window of messages per frame and
-    keeps only the newest update of a mesh for a reader that falls behind, so a starved
-    reader gets the newest arm in each frame, not every redraw). On an idle machine both
-    exceed the rate."""
+    The lower bound is taken of what this machine let through in the same seconds: the
+    bursts of redraws, and the websocket frames the browser received. Viser sends one window
+    of messages (1/60 s) per frame and keeps only the newest update of a mesh in it, so
+    redraws closer together than a window (a starved update thread catching up) reach the
+    browser as one update. Frames carry the gizmo and panel updates too, so not every frame
+    holds the arm; beside two CPU hogs once 6.2 frames/s held 2.9 arm updates/s while 8.1
+    redraws/s came in bursts (redraw p99 203 ms). On an idle machine both exceed the rate."""
     viewer = live.viewer
     assert viewer is not None
     rate = viewer.rate_hz
     warm_s, window_s = 0.75, 2.0
 
     async def scenario() -> tuple[
-        list[float], list[float], list[Msg], float, Stats, Stats, list[float]
+        list[float], list[float], list[Msg], float, Stats, Stats, list[float], list[float]
     ]:
         async with BrowserClient(port(live)) as a:
             look = await a.wait_for(lambda m: m["type"] == "SetCameraLookAtMessage")
@@ -186,10 +189,13 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
                 if t >= t_live and m["type"] == "MeshMessage" and m["name"].startswith("/arm")
             ]
             frames = [t for t in a.frames if t0 <= t < t1]
-            return segments, rigid, new_meshes, t1 - t0, before, after, frames
+            redrawn = [t for t in viewer.redraw_times() if t0 <= t < t1]
+            return segments, rigid, new_meshes, t1 - t0, before, after, frames, redrawn
 
     try:
-        segments, rigid, new_meshes, seconds, before, after, frames = asyncio.run(scenario())
+        segments, rigid, new_meshes, seconds, before, after, frames, redrawn = asyncio.run(
+            scenario()
+        )
     finally:
         live.wait(lambda: np.linalg.norm(tip(live) - live.home) < 0.005, "the tip home", 10.0)
     redraws = after["redraws"] - before["redraws"]
@@ -197,6 +203,10 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     fresh_hz = (redraws + skipped) / seconds
     received_hz = len(segments) / seconds
     frames_hz = len(frames) / seconds
+    window_s = AsyncMessageBuffer.window_duration_sec
+    gaps = np.diff([-math.inf, *redrawn])
+    bursts = int(np.count_nonzero(gaps > window_s))
+    bursts_hz = bursts / seconds
     # Whole seconds from half a period before the first update: arrival jitter of less than
     # half a period moves no update across a boundary.
     start = segments[0] - 0.5 / rate
@@ -204,13 +214,17 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     print(
         f"\nmoving arm: {received_hz:.1f} arm-mesh updates/s received, viewer "
         f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s, "
-        f"{fresh_hz:.1f} ticks/s with new telemetry, {frames_hz:.1f} websocket frames/s "
+        f"{fresh_hz:.1f} ticks/s with new telemetry, {bursts_hz:.1f} bursts/s of redraws, "
+        f"{frames_hz:.1f} websocket frames/s "
         f"received (rate {rate:g} Hz); per second "
         f"{per_second}; redraw "
         f"{after['update_ms']['p50']:.2f} ms (p99 {after['update_ms']['p99']:.2f}), CPU "
         f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f})"
     )
-    assert received_hz >= 0.6 * min(rate, fresh_hz, frames_hz), (received_hz, fresh_hz, frames_hz)
+    # The viewer redraws for the browser at each tick with a visible change,
+    assert redraws / seconds >= 0.6 * min(rate, fresh_hz), (redraws / seconds, fresh_hz)
+    # and the browser receives those redraws, as far as windows and frames let them through.
+    assert received_hz >= 0.6 * min(rate, bursts_hz, frames_hz), (received_hz, bursts_hz, frames_hz)
     assert max(per_second) <= rate + 1
     assert received_hz <= rate + 1
     assert abs(len(rigid) - len(segments)) <= 1  # one vertex buffer per mesh and redraw
