@@ -102,7 +102,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="bridge processes to start beside the server: sim (the simulated plant, default), "
         "emulate (the plant behind emulated Modbus and QTM RT, with both real bridges), "
         "festo,qualisys (the real hardware, settings from [bridge.*] of the description), "
-        "festo or qualisys alone, or none",
+        "festo or qualisys alone, or none. A bridge that exits is started again (the arm "
+        "stays vented until POST /api/reset)",
     )
     p.add_argument(
         "--no-sim", action="store_true", help="start no bridge (the same as --bridges none)"
