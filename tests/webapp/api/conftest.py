@@ -4,6 +4,7 @@ session, an httpx client on it, and `arm`, which puts the arm back after a test.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -11,11 +12,26 @@ from sopra_api_harness import LiveServer, wait_for
 
 from webapp.core.task_runner import FINAL
 
+API_TESTS = Path(__file__).parent
+_running: list[LiveServer] = []
+
+
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
+    """After the last API test, stop the live server (pytest would keep a session fixture to
+    the session's end; a package scope needs an `__init__.py` these directories lack). Left
+    running, its loop, link and simulator took 20-40 % of a core in the test process while
+    later modules ran, and their in-process servers shared the GIL with it."""
+    if nextitem is None or API_TESTS not in nextitem.path.parents:
+        while _running:
+            _running.pop().stop()
+
 
 @pytest.fixture(scope="session")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:
-    """The live server, shared by all API tests (started once, ~3 s)."""
+    """The live server, shared by the API tests (started once, ~3 s; stopped after the last
+    of them)."""
     server = LiveServer(tmp_path_factory.mktemp("api") / "bridge.stderr")
+    _running.append(server)
     try:
         server.start()
         yield server
