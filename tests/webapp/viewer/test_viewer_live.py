@@ -166,7 +166,7 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     warm_s, window_s = 0.75, 2.0
 
     async def scenario() -> tuple[
-        list[float], list[float], list[Msg], float, Stats, Stats, list[float], list[float]
+        list[float], list[float], list[Msg], float, float, Stats, Stats, list[float], list[float]
     ]:
         async with BrowserClient(port(live)) as a:
             look = await a.wait_for(lambda m: m["type"] == "SetCameraLookAtMessage")
@@ -190,11 +190,11 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
             ]
             frames = [t for t in a.frames if t0 <= t < t1]
             redrawn = [t for t in viewer.redraw_times() if t0 <= t < t1]
-            return segments, rigid, new_meshes, t1 - t0, before, after, frames, redrawn
+            return segments, rigid, new_meshes, t0, t1 - t0, before, after, frames, redrawn
 
     try:
-        segments, rigid, new_meshes, seconds, before, after, frames, redrawn = asyncio.run(
-            scenario()
+        segments, rigid, new_meshes, t_window_s, seconds, before, after, frames, redrawn = (
+            asyncio.run(scenario())
         )
     finally:
         live.wait(lambda: np.linalg.norm(tip(live) - live.home) < 0.005, "the tip home", 10.0)
@@ -209,8 +209,10 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     bursts_hz = bursts / seconds
     # Whole seconds from half a period before the first update: arrival jitter of less than
     # half a period moves no update across a boundary.
-    start = segments[0] - 0.5 / rate
+    start = segments[0] - 0.5 / rate if segments else t_window_s
     per_second = [sum(1 for t in segments if start + k <= t < start + k + 1) for k in (0, 1)]
+    control = live.runtime.control
+    assert control is not None
     print(
         f"\nmoving arm: {received_hz:.1f} arm-mesh updates/s received, viewer "
         f"{redraws / seconds:.1f} redraws/s, {skipped / seconds:.1f} skipped/s, "
@@ -219,7 +221,8 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
         f"received (rate {rate:g} Hz); per second "
         f"{per_second}; redraw "
         f"{after['update_ms']['p50']:.2f} ms (p99 {after['update_ms']['p99']:.2f}), CPU "
-        f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f})"
+        f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f}); "
+        f"loop mode {control.mode}, {control.stats.stale_holds} stale holds so far"
     )
     # The viewer redraws for the browser at each tick with a visible change,
     assert redraws / seconds >= 0.6 * min(rate, fresh_hz), (redraws / seconds, fresh_hz)
