@@ -94,8 +94,12 @@ class BridgeChildren:
             code = proc.poll()
             if code is None or time.monotonic() - self._started_s[i] < self.restart_every_s:
                 continue
-            self.procs[i] = subprocess.Popen(self.commands[i])
             self._started_s[i] = time.monotonic()
+            try:
+                self.procs[i] = subprocess.Popen(self.commands[i])
+            except OSError as exc:  # tried again after restart_every_s; the watcher goes on
+                lines.append(f"{self.name(self.commands[i])} exited (code {code}); {exc}")
+                continue
             self.restarts[i] += 1
             lines.append(
                 f"{self.name(self.commands[i])} exited (code {code}); started it again "

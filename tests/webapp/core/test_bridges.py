@@ -138,3 +138,23 @@ def test_a_child_that_exits_is_started_again_no_more_often_than_its_interval() -
     finally:
         children.stop()
     assert all(proc.poll() is not None for proc in children.procs)
+
+
+def test_a_child_that_cannot_be_started_again_is_reported_and_tried_again(tmp_path: Path) -> None:
+    """A restart that fails to spawn (here: the program is gone) gives a line, not an
+    exception that would end `sopra serve`'s watcher, and is tried again later."""
+    program = tmp_path / "bridge"
+    program.write_text("#!/bin/sh\nexit 4\n")
+    program.chmod(0o755)
+    command = [str(program), "-", "-", "bridge", "gone"]
+    children = BridgeChildren([command], restart_every_s=0.0)
+    try:
+        children.procs[0].wait(60)
+        program.unlink()
+        (line,) = children.check()
+        assert line.startswith("sopra bridge gone exited (code 4); [Errno 2]")
+        assert children.restarts == [0]
+        (again,) = children.check()
+        assert again == line
+    finally:
+        children.stop()
