@@ -102,8 +102,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="bridge processes to start beside the server: sim (the simulated plant, default), "
         "emulate (the plant behind emulated Modbus and QTM RT, with both real bridges), "
         "festo,qualisys (the real hardware, settings from [bridge.*] of the description), "
-        "festo or qualisys alone, or none. A bridge that exits is started again (the arm "
-        "stays vented until POST /api/reset)",
+        "festo or qualisys alone, or none. A bridge that exits is started again after 5 s, "
+        "twice as long each time it fails again, up to 60 s (the arm stays vented until "
+        "POST /api/reset)",
     )
     p.add_argument(
         "--no-sim", action="store_true", help="start no bridge (the same as --bridges none)"

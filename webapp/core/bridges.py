@@ -17,6 +17,11 @@ CHILD_STOP_S = 3.0
 RESTART_EVERY_S = 5.0
 """A child that exits is started again, but no sooner than this after its last start: one
 that fails at once restarts every few seconds, not in a tight loop [s]."""
+RESTART_MAX_S = 60.0
+"""A child that keeps failing waits twice as long before each restart, up to this [s]: a
+bridge that cannot reach its hardware fills the event log with one line a minute, not 12."""
+RAN_WELL_S = 60.0
+"""A child that ran this long before it exited waits `RESTART_EVERY_S` again [s]."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -74,11 +79,24 @@ class BridgeChildren:
     vented and the server has latched its loss, so the arm stays vented until
     POST /api/reset (docs/architecture.md, "Processes and threads")."""
 
-    def __init__(self, commands: list[list[str]], restart_every_s: float = RESTART_EVERY_S) -> None:
+    def __init__(
+        self,
+        commands: list[list[str]],
+        restart_every_s: float = RESTART_EVERY_S,
+        restart_max_s: float = RESTART_MAX_S,
+        ran_well_s: float = RAN_WELL_S,
+    ) -> None:
         self.commands = commands
         self.restart_every_s = restart_every_s
+        self.restart_max_s = restart_max_s
+        self.ran_well_s = ran_well_s
         self.procs = [subprocess.Popen(cmd) for cmd in commands]
         self._started_s = [time.monotonic()] * len(commands)
+        self._wait_s: list[float | None] = [None] * len(commands)
+        """Per child: how long after its last start it may start again, once it has exited
+        (None while it runs) [s]."""
+        self._failures = [0] * len(commands)
+        """Per child: exits in a row within `ran_well_s` of their start."""
         self.restarts = [0] * len(commands)
 
     @staticmethod
@@ -87,19 +105,34 @@ class BridgeChildren:
         return f"sopra bridge {command[4]}"
 
     def check(self) -> list[str]:
-        """Start again each child that has exited (at most once per `restart_every_s`); a
-        line for the event log for each."""
+        """Start again each child that has exited; a line for the event log for each.
+
+        The first restart comes no sooner than `restart_every_s` after the child's last
+        start; each exit in a row within `ran_well_s` of its start doubles that wait, up to
+        `restart_max_s`."""
         lines = []
         for i, proc in enumerate(self.procs):
             code = proc.poll()
-            if code is None or time.monotonic() - self._started_s[i] < self.restart_every_s:
+            if code is None:
                 continue
-            self._started_s[i] = time.monotonic()
+            now = time.monotonic()
+            wait = self._wait_s[i]
+            if wait is None:  # seen exited for the first time
+                ran_well = now - self._started_s[i] >= self.ran_well_s
+                self._failures[i] = 0 if ran_well else self._failures[i] + 1
+                wait = self._wait_s[i] = min(
+                    self.restart_every_s * 2.0 ** max(self._failures[i] - 1, 0),
+                    self.restart_max_s,
+                )
+            if now - self._started_s[i] < wait:
+                continue
+            self._started_s[i] = now
             try:
                 self.procs[i] = subprocess.Popen(self.commands[i])
-            except OSError as exc:  # tried again after restart_every_s; the watcher goes on
+            except OSError as exc:  # tried again after the same wait; the watcher goes on
                 lines.append(f"{self.name(self.commands[i])} exited (code {code}); {exc}")
                 continue
+            self._wait_s[i] = None
             self.restarts[i] += 1
             lines.append(
                 f"{self.name(self.commands[i])} exited (code {code}); started it again "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import subprocess
 import sys
@@ -115,29 +116,62 @@ def test_a_bridge_runs_every_thread_under_the_scheduling_it_reports(
         bridge.stop()
 
 
-def test_a_child_that_exits_is_started_again_no_more_often_than_its_interval() -> None:
+def _restart_times(children: BridgeChildren, restarts: int) -> tuple[list[float], list[str]]:
+    """Call `check` every 20 ms until `restarts` restarts of child 0: the start times (the
+    first start, then each restart) [s, monotonic] and the lines."""
+    starts, lines = [time.monotonic()], []
+    deadline = starts[0] + 120.0
+    while len(lines) < restarts:
+        assert time.monotonic() < deadline, f"only {len(lines)} restarts in 120 s: {lines}"
+        new = children.check()
+        if new:
+            starts.append(time.monotonic())
+            lines += new
+        time.sleep(0.02)
+    return starts, lines
+
+
+def test_a_child_that_keeps_failing_waits_twice_as_long_each_time_up_to_the_most() -> None:
     """`BridgeChildren.check` restarts an exited child with the same argv, one line each
-    time, but not within `restart_every_s` of its last start; a running child is left
-    alone."""
-    failing = [sys.executable, "-c", "raise SystemExit(3)", "bridge", "nonesuch"]
+    time; each restart in a row waits twice as long after the last start as the one before,
+    from `restart_every_s` up to `restart_max_s`. A running child is left alone."""
+    failing = ["sh", "-c", "exit 3", "-", "nonesuch"]
     running = [sys.executable, "-c", "import time; time.sleep(60)"]
-    children = BridgeChildren([failing, running], restart_every_s=3600.0)
+    children = BridgeChildren([failing, running], restart_every_s=0.25, restart_max_s=1.0)
     try:
-        first, sleeper = children.procs
-        first.wait(60)
-        assert children.check() == []  # exited within restart_every_s of its start
-        children.restart_every_s = 0.0
-        (line,) = children.check()
-        assert children.procs[0] is not first
-        assert line == (
+        sleeper = children.procs[1]
+        starts, lines = _restart_times(children, 5)
+        gaps = [b - a for a, b in itertools.pairwise(starts)]
+        print("gaps between starts [s]:", [round(g, 2) for g in gaps])
+        for gap, least in zip(gaps, (0.25, 0.5, 1.0, 1.0, 1.0), strict=True):
+            assert gap >= least, gaps
+        assert max(gaps[3:]) < 2.0, f"the wait grew past restart_max_s: {gaps}"
+        assert lines[0].startswith("sopra bridge nonesuch exited (code 3); started it again ")
+        assert lines[-1] == (
             f"sopra bridge nonesuch exited (code 3); started it again "
-            f"(restart 1, pid {children.procs[0].pid})"
+            f"(restart 5, pid {children.procs[0].pid})"
         )
+        assert children.restarts == [5, 0]
         assert children.procs[0].args == failing
         assert children.procs[1] is sleeper and sleeper.poll() is None
     finally:
         children.stop()
     assert all(proc.poll() is not None for proc in children.procs)
+
+
+def test_a_child_that_ran_well_before_it_exited_waits_the_first_interval_again() -> None:
+    """Exits after `ran_well_s` of running do not count as failures in a row: the wait stays
+    at `restart_every_s` (doubling, the fourth restart would wait 2 s)."""
+    lasting = ["sh", "-c", "sleep 0.4; exit 5", "-", "lasting"]
+    children = BridgeChildren([lasting], restart_every_s=0.25, restart_max_s=60.0, ran_well_s=0.3)
+    try:
+        starts, _lines = _restart_times(children, 4)
+        gaps = [b - a for a, b in itertools.pairwise(starts)]
+        print("gaps between starts [s]:", [round(g, 2) for g in gaps])
+        assert min(gaps) >= 0.4  # each ran its 0.4 s
+        assert gaps[-1] < 2.0, f"the wait doubled though each run lasted ran_well_s: {gaps}"
+    finally:
+        children.stop()
 
 
 def test_a_child_that_cannot_be_started_again_is_reported_and_tried_again(tmp_path: Path) -> None:
