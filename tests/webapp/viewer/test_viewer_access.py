@@ -83,9 +83,29 @@ def notification(title: str):
     return pred
 
 
+def gizmo_diagnosis(live: LiveSystem) -> str:
+    """What the viewer's gizmo waits on, for a failure message: drags, the target request's
+    settling, how old the newest telemetry is, and the update thread's ticks."""
+    viewer, snapshot = live.viewer, live.runtime.snapshot
+    if viewer is None or snapshot is None:
+        return f"viewer {viewer}, snapshot {snapshot}"
+    state = snapshot.state
+    stats = viewer.stats()
+    return (
+        f"gizmo dragging {viewer.gizmo.dragging}, target settled "
+        f"{viewer.commands.settled('target', state.t_ns)}, telemetry "
+        f"{(time.time_ns() - state.t_ns) / 1e6:.0f} ms old, gizmo at "
+        f"{viewer.gizmo.handle.position} against target {state.target_position_m}; "
+        f"viewer ticks {stats['ticks']} (idle {stats['idle_ticks']}), errors {stats['errors']}"
+    )
+
+
 def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveSystem) -> None:
     """A's drag takes the lease; B's drag is refused naming A, B's gizmo snaps back, the
-    target stays A's; the panel names A; A's leaving frees the lease."""
+    target stays A's; the panel names A; A's leaving frees the lease.
+
+    B waits for the refusal and the snap-back 3 s plus three times what A's drag took to
+    become the target (the same viser loop and runtime, measured just before)."""
 
     async def scenario() -> None:
         async with BrowserClient(port(live)) as a:
@@ -94,15 +114,24 @@ def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveS
                 assert a_id != b_id
                 name = await a.node_name("TransformControlsMessage")
                 goal = target(live) + np.array([0.0, 0.01, 0.0])
+                t_a = time.monotonic()
                 await a.drag(name, [tuple(goal)])  # type: ignore[list-item]
                 live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "A's target", 10.0)
+                timeout_s = 3.0 + 3.0 * (time.monotonic() - t_a)
                 held = live.runtime.lease.holder()
                 assert held is not None and held.client == a_id and not held.implicit
                 t_b = time.monotonic()
                 await b.drag(name, [tuple(goal + np.array([0.0, -0.02, 0.0]))])  # type: ignore[list-item]
-                note = await b.wait_for(notification("Target refused"), 3.0, after_s=t_b)
+                note = await b.wait_for(notification("Target refused"), timeout_s, after_s=t_b)
                 assert f"control lease held by client '{a_id}'" in note["props"]["body"]
-                await b.wait_for(is_position(name, goal, 2e-3), 3.0, after_s=t_b)
+                try:
+                    await b.wait_for(is_position(name, goal, 2e-3), timeout_s, after_s=t_b)
+                except AssertionError as exc:
+                    raise AssertionError(f"no snap-back: {exc}; {gizmo_diagnosis(live)}") from None
+                t_back = min(
+                    t for t, m in b.received if t >= t_b and is_position(name, goal, 2e-3)(m)
+                )
+                print(f"\nB refused and snapped back {(t_back - t_b) * 1e3:.0f} ms after its drag")
                 assert np.allclose(target(live), goal, atol=1e-6)
                 status = await b.wait_for(lambda m: f"control: client '{a_id}'" in markdown(m))
                 assert "lease" in markdown(status)
