@@ -95,8 +95,8 @@ class BridgeChildren:
         self._wait_s: list[float | None] = [None] * len(commands)
         """Per child: how long after its last start it may start again, once it has exited
         (None while it runs) [s]."""
-        self._failures = [0] * len(commands)
-        """Per child: exits in a row within `ran_well_s` of their start."""
+        self._last_wait_s: list[float | None] = [None] * len(commands)
+        """Per child: the wait before its last restart (None before any) [s]."""
         self.restarts = [0] * len(commands)
 
     @staticmethod
@@ -118,12 +118,12 @@ class BridgeChildren:
             now = time.monotonic()
             wait = self._wait_s[i]
             if wait is None:  # seen exited for the first time
-                ran_well = now - self._started_s[i] >= self.ran_well_s
-                self._failures[i] = 0 if ran_well else self._failures[i] + 1
-                wait = self._wait_s[i] = min(
-                    self.restart_every_s * 2.0 ** max(self._failures[i] - 1, 0),
-                    self.restart_max_s,
-                )
+                last = self._last_wait_s[i]
+                if last is None or now - self._started_s[i] >= self.ran_well_s:
+                    wait = self.restart_every_s
+                else:  # doubled, never past the most (no exponent to overflow in a long run)
+                    wait = min(2.0 * last, self.restart_max_s)
+                self._wait_s[i] = self._last_wait_s[i] = wait
             if now - self._started_s[i] < wait:
                 continue
             self._started_s[i] = now
