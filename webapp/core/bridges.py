@@ -92,11 +92,10 @@ class BridgeChildren:
         self.ran_well_s = ran_well_s
         self.procs = [subprocess.Popen(cmd) for cmd in commands]
         self._started_s = [time.monotonic()] * len(commands)
-        self._wait_s: list[float | None] = [None] * len(commands)
-        """Per child: how long after its last start it may start again, once it has exited
-        (None while it runs) [s]."""
-        self._last_wait_s: list[float | None] = [None] * len(commands)
-        """Per child: the wait before its last restart (None before any) [s]."""
+        self._wait_s = [0.0] * len(commands)
+        """Per child: the wait before its last restart (0 before any) [s]."""
+        self._due_s: list[float | None] = [None] * len(commands)
+        """Per child that has exited: when it may start again (None while it runs) [s]."""
         self.restarts = [0] * len(commands)
 
     @staticmethod
@@ -116,23 +115,25 @@ class BridgeChildren:
             if code is None:
                 continue
             now = time.monotonic()
-            wait = self._wait_s[i]
-            if wait is None:  # seen exited for the first time
-                last = self._last_wait_s[i]
-                if last is None or now - self._started_s[i] >= self.ran_well_s:
+            due = self._due_s[i]
+            if due is None:  # seen exited for the first time
+                last = self._wait_s[i]
+                if not last or now - self._started_s[i] >= self.ran_well_s:
                     wait = self.restart_every_s
                 else:  # doubled, never past the most (no exponent to overflow in a long run)
                     wait = min(2.0 * last, self.restart_max_s)
-                self._wait_s[i] = self._last_wait_s[i] = wait
-            if now - self._started_s[i] < wait:
+                self._wait_s[i] = wait
+                due = self._due_s[i] = self._started_s[i] + wait
+            if now < due:
                 continue
             self._started_s[i] = now
             try:
                 self.procs[i] = subprocess.Popen(self.commands[i])
             except OSError as exc:  # tried again after the same wait; the watcher goes on
+                self._due_s[i] = now + self._wait_s[i]
                 lines.append(f"{self.name(self.commands[i])} exited (code {code}); {exc}")
                 continue
-            self._wait_s[i] = None
+            self._due_s[i] = None
             self.restarts[i] += 1
             lines.append(
                 f"{self.name(self.commands[i])} exited (code {code}); started it again "
