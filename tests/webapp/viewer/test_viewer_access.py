@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser._messages as vm
-from viewer_live_system import LiveSystem, click_reset_until_rearmed, port, target
+from viewer_live_system import LiveSystem, click_reset_until_rearmed, client_wait_s, port, target
 from viser_ws_client import BrowserClient, Msg, is_gui_value, is_position
 
 from webapp.core.recording import read_recording, recording_files
@@ -117,7 +117,7 @@ def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveS
                 t_a = time.monotonic()
                 await a.drag(name, [tuple(goal)])  # type: ignore[list-item]
                 live.wait(lambda: np.allclose(target(live), goal, atol=1e-6), "A's target", 10.0)
-                timeout_s = 3.0 + 3.0 * (time.monotonic() - t_a)
+                timeout_s = client_wait_s(time.monotonic() - t_a)
                 held = live.runtime.lease.holder()
                 assert held is not None and held.client == a_id and not held.implicit
                 t_b = time.monotonic()
@@ -125,12 +125,10 @@ def test_a_second_browser_is_refused_while_the_first_holds_the_lease(live: LiveS
                 note = await b.wait_for(notification("Target refused"), timeout_s, after_s=t_b)
                 assert f"control lease held by client '{a_id}'" in note["props"]["body"]
                 try:
-                    await b.wait_for(is_position(name, goal, 2e-3), timeout_s, after_s=t_b)
+                    back = await b.wait_for(is_position(name, goal, 2e-3), timeout_s, after_s=t_b)
                 except AssertionError as exc:
                     raise AssertionError(f"no snap-back: {exc}; {gizmo_diagnosis(live)}") from None
-                t_back = min(
-                    t for t, m in b.received if t >= t_b and is_position(name, goal, 2e-3)(m)
-                )
+                t_back = next(t for t, m in b.received if m is back)
                 print(f"\nB refused and snapped back {(t_back - t_b) * 1e3:.0f} ms after its drag")
                 assert np.allclose(target(live), goal, atol=1e-6)
                 status = await b.wait_for(lambda m: f"control: client '{a_id}'" in markdown(m))

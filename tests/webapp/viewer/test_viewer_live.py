@@ -21,6 +21,7 @@ from viewer_live_system import (
     arm_vertex_updates,
     circle_target,
     click_reset_until_rearmed,
+    client_wait_s,
     port,
     port_is_free,
     target,
@@ -104,7 +105,7 @@ def test_refused_drag_snaps_back_and_tells_the_dragger(live: LiveSystem) -> None
     with pytest.raises(UnreachableTargetError):
         live.run(live.runtime.set_target(far), timeout_s=60.0)
     refusal_s = time.monotonic() - t0
-    timeout_s = 3.0 + 3.0 * refusal_s
+    timeout_s = client_wait_s(refusal_s)
 
     async def scenario() -> float:
         async with BrowserClient(port(live)) as a:

@@ -206,6 +206,12 @@ def target(live: LiveSystem) -> np.ndarray:
     return np.array(snap.state.target_position_m)
 
 
+def client_wait_s(measured_s: float) -> float:
+    """How long a browser waits for an answer [s]: 3 s plus three times what a like request
+    took the same system just before (`measured_s`), so a loaded machine waits longer."""
+    return 3.0 + 3.0 * measured_s
+
+
 async def click_reset_until_rearmed(browser: Any, live: LiveSystem, timeout_s: float = 5.0) -> None:
     """Click Reset (on a `viser_ws_client.BrowserClient`) until the e-stop is cleared: the
     watchdog refuses re-arming while mocap is late for a moment on a loaded machine."""
