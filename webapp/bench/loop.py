@@ -267,6 +267,7 @@ async def _run_loop(robot: Robot, rate_hz: float, seconds: float, realtime: bool
             link,
             rate_hz=rate_hz,
             realtime=realtime,
+            blocking_wait=True,  # as in `sopra serve`; this thread's other tasks only wait
         )
         task = asyncio.create_task(control.run())
         deadline = time.monotonic() + 20

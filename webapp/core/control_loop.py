@@ -81,6 +81,7 @@ class ControlLoop:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         hold_periods: float = 3.0,
         realtime: bool = True,
+        blocking_wait: bool = False,
     ) -> None:
         check_rate_hz(rate_hz)
         self.controller = controller
@@ -96,6 +97,10 @@ class ControlLoop:
         self.clock_ns = clock_ns
         self.realtime = realtime
         """`run()` asks for SCHED_FIFO on its thread (see `webapp.core.scheduling`)."""
+        self.blocking_wait = blocking_wait
+        """Wait for each tick in `time.sleep`, blocking the asyncio loop: its other callbacks
+        run once per tick, after the step. Cheaper than asyncio's timer; for a loop that has
+        its thread to itself (docs/architecture.md, "Control loop")."""
         self.stats = LoopStats()
         self.seq = 0
         self.gripper_closed = False
@@ -206,12 +211,12 @@ class ControlLoop:
             now = self.clock_ns()
             if now < next_tick:
                 remaining = (next_tick - now) * 1e-9
-                if remaining > SPIN_S:
+                if remaining > SPIN_S and not self.blocking_wait:
                     # asyncio's timers fire up to 1 ms late (epoll rounds up to whole ms):
                     # wake early and sleep the rest precisely below.
                     await asyncio.sleep(remaining - SPIN_S)
                     continue
-                time.sleep(remaining)  # < SPIN_S; blocks the loop for that long at most
+                time.sleep(remaining)  # < SPIN_S, or the whole wait if blocking_wait
             start = self.clock_ns()
             self.stats.lateness_us.append((start - next_tick) / 1e3)
             with self.lock:

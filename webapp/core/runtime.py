@@ -204,6 +204,7 @@ class Runtime:
                 self.link,
                 rate_hz=self.settings.rate_hz,
                 realtime=self.settings.realtime,
+                blocking_wait=True,  # this thread's loop has only the link's callbacks besides
             )
             self.control.stats.link_scheduling = link_scheduling
             self.control.on_telemetry = self._on_telemetry
