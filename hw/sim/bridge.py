@@ -4,11 +4,12 @@ bridges' protocol.
 One thread paces the plant against the clock (fixed 1 ms steps, catching up by at most
 `MAX_CATCH_UP_S` after a stall), applies the newest valid command, publishes mocap frames at
 the mocap rate and valve state at the valve rate. It wakes only when something is due on the
-wire (a capture, a frame whose latency has passed, a valve state) and then runs the steps
-since its last wake in one go, each step at its own time: every command, in order, counts
-from the step after its arrival, a capture is stamped with its step's time. So the plant is
-the same as one stepped on time at 1 kHz, for ~400 wake-ups a second instead of 1000 (on a VM each
-wake-up costs more than a plant step). Wire stamps (`t_ns`) are wall-clock time
+wire (a frame whose latency has passed, a valve state) and then runs the steps since its
+last wake in one go, each step at its own time: every command, in order, counts from the
+step after its arrival, a capture is stamped with its step's time, and a frame is released
+as soon as its capture step has run. So the plant is the same as one stepped on time at
+1 kHz, for ~300 wake-ups a second instead of 1000 (on a VM each wake-up costs more than a
+plant step). Wire stamps (`t_ns`) are wall-clock time
 (`time.time_ns`), comparable across machines with synchronized clocks.
 
 Its own watchdog vents every channel to 0 Pa and sets `fault` when no valid command arrived
@@ -22,6 +23,7 @@ With `fault_injection` (`--fault-injection`, tests only) it also obeys fault req
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -46,6 +48,9 @@ MAX_CATCH_UP_S = 0.05
 MAX_SLEEP_S = 0.02
 """Longest sleep between wake-ups [s]: stop() is noticed, and a slow rate never looks like
 a stall (below `MAX_CATCH_UP_S`)."""
+STEP_FUZZ_S = 1e-9
+"""Plant time is a float sum of steps: a step this close before an instant counts as at it,
+so rounding never moves a capture or a valve state one step later [s]."""
 COMMAND_BACKLOG = 1000
 """Commands kept for their steps; a stalled plant drops the oldest (1 s at 1 kHz)."""
 WATCHDOG_FAULT = "command timeout: vented"
@@ -69,6 +74,11 @@ class BridgeSettings:
             raise ValueError(f"valve rate must be in [1, 1000] Hz, got {self.valve_rate_hz}")
         if not 0.005 <= self.valve_timeout_s <= 10.0:
             raise ValueError(f"valve timeout must be in [0.005, 10] s, got {self.valve_timeout_s}")
+
+
+def step_at_or_after(sim_t: float, dt: float, t_s: float) -> float:
+    """Plant time of the first step after `sim_t` that is at or after `t_s` [s]."""
+    return sim_t + dt * max(1, math.ceil((t_s - STEP_FUZZ_S - sim_t) / dt))
 
 
 class SimBridge:
@@ -146,12 +156,18 @@ class SimBridge:
         dt = self.plant.config.dt_s
         mocap_period = 1.0 / self.settings.mocap_rate_hz
         valve_period = 1.0 / self.settings.valve_rate_hz
+        latency_s = self.plant_config.mocap_latency_s
         start_ns = time.monotonic_ns()
         sim_t = 0.0
         next_mocap = next_valve = 0.0
         while not self._stop.is_set():
             now = (time.monotonic_ns() - start_ns) * 1e-9
             wall_offset_ns = time.time_ns() - time.monotonic_ns()  # the wall clock may step
+            while not self._fault_requests.empty():
+                fault = self._fault_requests.get()
+                _log.warning("injected fault: %s", fault)
+                self.mocap_faults.apply(fault, time.monotonic_ns())
+            self._release_frames()  # those captured at an earlier wake-up: before any step
             if now - sim_t > MAX_CATCH_UP_S:
                 sim_t = now - MAX_CATCH_UP_S  # stalled: drop the backlog, don't spiral
             while sim_t + dt <= now:
@@ -159,28 +175,36 @@ class SimBridge:
                 self._apply_commands(step_ns)
                 self.plant.step()
                 sim_t += dt
-                if sim_t >= next_mocap:
+                if sim_t >= next_mocap - STEP_FUZZ_S:
                     self.mocap.capture(step_ns + wall_offset_ns)
                     next_mocap += mocap_period
                     if next_mocap < sim_t:
                         next_mocap = sim_t + mocap_period
-                if sim_t >= next_valve:
+                    self._release_frames()  # out before the steps after its capture
+                if sim_t >= next_valve - STEP_FUZZ_S:
                     # On the plant's clock like mocap, so a starved process catches up on
                     # its valve-state rate too instead of publishing once per late wake-up.
                     self._publish_valve_state(step_ns + wall_offset_ns)
                     next_valve = max(next_valve + valve_period, sim_t - MAX_CATCH_UP_S)
-            while not self._fault_requests.empty():
-                fault = self._fault_requests.get()
-                _log.warning("injected fault: %s", fault)
-                self.mocap_faults.apply(fault, time.monotonic_ns())
-            frames = self.mocap_faults.filter(self.mocap.due(time.time_ns()), time.monotonic_ns())
-            for frame in frames:
-                self.link.publish_mocap_frame(frame)
-            self._sleep_until_due(start_ns, sim_t, dt, min(next_mocap, next_valve))
+            self._release_frames()
+            # A frame needs no wake-up of its own at its capture: the wake-up at its release
+            # steps through that instant first and captures it there, on the plant's clock
+            # with the commands in force by their own stamps (300 wake-ups/s, not 400).
+            release_s = step_at_or_after(sim_t, dt, next_mocap) + latency_s
+            self._sleep_until_due(
+                start_ns, sim_t, dt, min(release_s, step_at_or_after(sim_t, dt, next_valve))
+            )
+
+    def _release_frames(self) -> None:
+        """Publish the frames whose latency has passed (and the mocap faults let through)."""
+        frames = self.mocap_faults.filter(self.mocap.due(time.time_ns()), time.monotonic_ns())
+        for frame in frames:
+            self.link.publish_mocap_frame(frame)
 
     def _sleep_until_due(self, start_ns: int, sim_t: float, dt: float, next_s: float) -> None:
-        """Sleep until the next step that is due on the wire (`next_s`, plant time [s]), the
-        next pending frame's release, or a new fault request; at most `MAX_SLEEP_S`."""
+        """Sleep until something is due on the wire at `next_s` (plant time [s]: the next
+        valve state, or the release of the next frame to capture), the next captured frame's
+        release, or a new fault request; at most `MAX_SLEEP_S`."""
         wake_ns = start_ns + round(max(next_s, sim_t + dt) * 1e9)
         due_wall_ns = self.mocap.next_due_ns()
         if due_wall_ns is not None:
