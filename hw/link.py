@@ -237,7 +237,8 @@ class Link(_Endpoint):
     thread. Otherwise each message wakes the loop (`call_soon_threadsafe`) and is delivered
     at once. Waking the thread at 300 messages/s cost the served process more than the
     messages did, and the control loop reads them only at its tick. Liveliness changes
-    always wake the loop, so one may be handled before frames that arrived ahead of it.
+    are always handed to the loop at once, so one may be handled before frames that arrived
+    ahead of it (a loop asleep in `time.sleep` takes them when it next yields).
     """
 
     def __init__(

@@ -6,10 +6,11 @@ One thread paces the plant against the clock (fixed 1 ms steps, catching up by a
 the mocap rate and valve state at the valve rate. It wakes only when something is due on the
 wire (a frame whose latency has passed, a valve state) and then runs the steps since its
 last wake in one go, each step at its own time: every command, in order, counts from the
-step after its arrival, a capture is stamped with its step's time, and a frame is released
-as soon as its capture step has run. So the plant is the same as one stepped on time at
-1 kHz, for ~300 wake-ups a second instead of 1000 (on a VM each wake-up costs more than a
-plant step). Wire stamps (`t_ns`) are wall-clock time
+step after its arrival, a capture is stamped with its step's time, and a frame goes out as
+soon as both its capture step has run and its latency has passed. So the plant is the same
+as one stepped on time at 1 kHz, for ~300 wake-ups a second at the default rates (200 Hz
+frames, 100 Hz valve state) instead of 1000 (on a VM each wake-up costs more than a plant
+step). Wire stamps (`t_ns`) are wall-clock time
 (`time.time_ns`), comparable across machines with synchronized clocks.
 
 Its own watchdog vents every channel to 0 Pa and sets `fault` when no valid command arrived

@@ -404,8 +404,8 @@ def test_a_blocking_wait_sleeps_the_thread_and_runs_other_callbacks_every_tick(
     """With `blocking_wait`, as `sopra serve` runs it on a thread of its own, the loop waits
     for its ticks in `time.sleep`, not in asyncio's selector: while it ticks, each selector
     call polls (timeout 0), one per tick. It still ticks at the rate, a callback posted from
-    another thread runs at the next tick (within three periods plus the longest lateness and
-    step the loop measured in the same run), and `stop()` from another thread ends it."""
+    another thread runs after the next step (within three periods plus the longest lateness
+    and step the loop measured in the same run), and `stop()` from another thread ends it."""
     selector = NotingSelector()
     started: dict[str, object] = {}
     ready = threading.Event()
@@ -443,14 +443,15 @@ def test_a_blocking_wait_sleeps_the_thread_and_runs_other_callbacks_every_tick(
         while control.stats.steps < 40:
             assert time.monotonic() < wait_for_steps, "the loop did not tick"
             time.sleep(0.01)
-        steps0, selects0, t0 = control.stats.steps, len(selector.timeouts), time.monotonic()
+        # steps run (`stats.steps` also counts the ticks a late step skipped)
+        ran0, selects0, t0 = len(control.stats.compute_us), len(selector.timeouts), time.monotonic()
         delays_s: list[float] = []
         for _ in range(50):
             posted = time.monotonic()
             loop.call_soon_threadsafe(lambda p=posted: delays_s.append(time.monotonic() - p))
             time.sleep(0.0137)  # not a multiple of the period: callbacks land all over a tick
         time.sleep(0.05)
-        steps1, t1 = control.stats.steps, time.monotonic()
+        ran1, t1 = len(control.stats.compute_us), time.monotonic()
         window = selector.timeouts[selects0 : len(selector.timeouts)]
         summary = control.stats.summary()
     finally:
@@ -458,16 +459,17 @@ def test_a_blocking_wait_sleeps_the_thread_and_runs_other_callbacks_every_tick(
         thread.join(5.0)
     assert not thread.is_alive(), "stop() did not end the loop"
 
-    rate = (steps1 - steps0) / (t1 - t0)
+    ran = ran1 - ran0
+    rate = ran / (t1 - t0)
     bound_s = 3 * PERIOD_S + (summary["lateness_us"]["max"] + summary["compute_us"]["max"]) * 1e-6
     print(
-        f"\nblocking wait: {rate:.1f} Hz; {len(window)} selector calls for {steps1 - steps0} "
-        f"steps, longest timeout {max(t or 0.0 for t in window) * 1e3:.2f} ms; callbacks "
+        f"\nblocking wait: {rate:.1f} steps/s; {len(window)} selector calls for {ran} steps, "
+        f"longest timeout {max(t or 0.0 for t in window) * 1e3:.2f} ms; callbacks "
         f"{len(delays_s)} of 50, delay p50 {sorted(delays_s)[len(delays_s) // 2] * 1e3:.2f} ms "
         f"max {max(delays_s) * 1e3:.2f} ms (bound {bound_s * 1e3:.1f} ms)"
     )
     assert abs(rate / RATE_HZ - 1.0) <= 0.10
     assert window and all(t == 0 for t in window), sorted(set(window), key=str)[-5:]
-    assert 0.9 * (steps1 - steps0) <= len(window) <= 1.1 * (steps1 - steps0) + 2
+    assert ran - 2 <= len(window) <= ran + 2  # one poll after each step
     assert len(delays_s) == 50
     assert max(delays_s) <= bound_s
