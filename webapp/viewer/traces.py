@@ -77,6 +77,11 @@ class TraceView:
         self._tips.clear()
         self._changed = True
 
+    def resend(self) -> None:
+        """Send the trace and the reference again on the next `update`."""
+        self._changed = True
+        self._trajectory = None
+
     def add_tip(self, state: TelemetryState, now_s: float | None = None) -> None:
         """Remember the tip of a new telemetry state, if it moved `step_m` since the last."""
         now_s = time.monotonic() if now_s is None else now_s

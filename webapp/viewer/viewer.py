@@ -25,7 +25,9 @@ import io
 import logging
 import threading
 import time
+import traceback
 from collections import deque
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +55,39 @@ PLOT_SAMPLE_S = 0.04
 SLOW_PERIOD_S = 0.2
 """Plots, status, objects, trace and checkbox sync are refreshed at 5 Hz."""
 STATS_WINDOW_S = 2.0
+
+
+def is_viser_event_race(exc: BaseException) -> bool:
+    """`exc` is viser's own race: viser 1.1 sets its message buffer's asyncio.Event from the
+    writing thread as well as through the event loop, and the first, from the viewer's update
+    thread, now and then meets the loop thread changing the event's waiters (RuntimeError:
+    deque mutated during iteration, seen under two CPU hogs). The message is buffered by
+    then and the next write wakes the sender; only the rest of that tick is lost."""
+    if not isinstance(exc, RuntimeError):
+        return False
+    frames = traceback.extract_tb(exc.__traceback__)
+    return (
+        len(frames) >= 2
+        and frames[-1].name == "set"
+        and Path(frames[-2].filename).name == "_async_message_buffer.py"
+    )
+
+
+def describe_error(exc: BaseException) -> str:
+    """`Type: message at file:line in function`: where `exc` was raised, and the viewer's
+    own frame that led there when that was in a library."""
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return f"{type(exc).__name__}: {exc}"
+    raised = frames[-1]
+    viewer_dir = str(Path(__file__).parent)
+    ours = next((f for f in reversed(frames) if f.filename.startswith(viewer_dir)), raised)
+    where = _place(raised) if ours is raised else f"{_place(raised)} from {_place(ours)}"
+    return f"{type(exc).__name__}: {exc} at {where}"
+
+
+def _place(frame: traceback.FrameSummary) -> str:
+    return f"{Path(frame.filename).name}:{frame.lineno} in {frame.name}"
 
 
 class Viewer:
@@ -97,6 +132,11 @@ class Viewer:
         self.thread_cpu_s = 0.0
         """CPU time of the update thread's ticks so far [s]."""
         self.errors = 0
+        self.viser_races = 0
+        """Ticks cut short by viser's own thread race (`is_viser_event_race`), not counted
+        as errors: their messages were sent, and the next tick sends the rest again."""
+        self.last_error: str | None = None
+        """The newest update error: its type and message, and where it was raised."""
         self._last_error_log_s = -1e9
 
     # --- life cycle -------------------------------------------------------------------------
@@ -181,6 +221,8 @@ class Viewer:
             "update_cpu_ms": pct(self._update_cpu_s),
             "thread_cpu_s": self.thread_cpu_s,
             "errors": self.errors,
+            "last_error": self.last_error,
+            "viser_races": self.viser_races,
         }
 
     def redraw_times(self) -> list[float]:
@@ -198,11 +240,16 @@ class Viewer:
             c0 = time.thread_time()
             try:
                 self._tick(now)
-            except Exception:
-                self.errors += 1
-                if now - self._last_error_log_s > 5.0:
-                    self._last_error_log_s = now
-                    log.exception("viewer update failed (%d so far)", self.errors)
+            except Exception as exc:
+                if is_viser_event_race(exc):
+                    self.viser_races += 1
+                    self._resend_next()
+                else:
+                    self.errors += 1
+                    self.last_error = describe_error(exc)
+                    if now - self._last_error_log_s > 5.0:
+                        self._last_error_log_s = now
+                        log.exception("viewer update failed (%d so far)", self.errors)
             self.thread_cpu_s += time.thread_time() - c0
 
     def _tick(self, now: float) -> None:
@@ -239,6 +286,14 @@ class Viewer:
         if now >= self._next_slow_s:
             self._next_slow_s = now + SLOW_PERIOD_S
             self._slow(snapshot, now)
+
+    def _resend_next(self) -> None:
+        """A tick was cut short: send the arm, the gizmo, the traces and the slow parts again
+        on the next one (what was already drawn stays)."""
+        self.arm.redraw_next()
+        self.gizmo.resync()
+        self.traces.resend()
+        self._next_slow_s = 0.0
 
     def _redraw_all_next(self) -> None:
         """After a time with no browser: what was drawn then may be stale, and the tips and

@@ -223,7 +223,8 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
         f"{per_second}; redraw "
         f"{after['update_ms']['p50']:.2f} ms (p99 {after['update_ms']['p99']:.2f}), CPU "
         f"{after['update_cpu_ms']['p50']:.2f} ms (p99 {after['update_cpu_ms']['p99']:.2f}); "
-        f"loop mode {control.mode}, {control.stats.stale_holds} stale holds so far"
+        f"loop mode {control.mode}, {control.stats.stale_holds} stale holds so far; viser's "
+        f"own event races so far {after['viser_races']}"
     )
     # The viewer redraws for the browser at each tick with a visible change,
     assert redraws / seconds >= 0.6 * min(rate, fresh_hz), (redraws / seconds, fresh_hz)
@@ -233,7 +234,7 @@ def test_a_moving_arm_is_redrawn_at_the_viewer_rate_and_camera_frames_the_arm(
     assert received_hz <= rate + 1
     assert abs(len(rigid) - len(segments)) <= 1  # one vertex buffer per mesh and redraw
     assert not new_meshes
-    assert after["errors"] == 0
+    assert after["errors"] == 0, after["last_error"]
 
 
 def test_checkbox_toggles_the_prismatic_joint_for_everyone(live: LiveSystem) -> None:

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib.util
 import io
 import threading
 import time
 import types
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,8 +23,10 @@ from viewer_live_system import free_port
 from control.description import load_description
 from hw.messages import TelemetryState
 from webapp.viewer.commands import Commands
+from webapp.viewer.redraw import check_rate_hz
 from webapp.viewer.status import status_markdown
 from webapp.viewer.traces import TRACE_STEP_M, TraceView, active_trajectory, polyline_segments
+from webapp.viewer.viewer import describe_error, is_viser_event_race
 from webapp.viewer.workspace_view import BOTH, HIDDEN, WITH, WITHOUT, WorkspaceView
 
 DESCRIPTION = load_description()
@@ -273,3 +277,49 @@ def test_status_names_mode_faults_link_and_task() -> None:
         "target refused",
     ):
         assert part in text
+
+
+def test_an_update_error_is_described_by_its_type_message_and_place() -> None:
+    """The viewer keeps its newest update error as one line (`Viewer.stats()["last_error"]`):
+    type, message and the viewer's file, line and function where it was raised."""
+    try:
+        check_rate_hz(-1.0)
+    except ValueError as exc:
+        line = describe_error(exc)
+    assert line.startswith("ValueError: viewer rate must be in [")
+    assert line.endswith("in check_rate_hz") and " at redraw.py:" in line
+    assert describe_error(KeyError("k")) == "KeyError: 'k'"  # never raised: no place
+
+
+def test_only_viser_s_own_event_race_is_told_apart_from_an_error(tmp_path: Path) -> None:
+    """A RuntimeError raised in an Event's `set` called from viser's message buffer is
+    viser's race (not counted as a viewer error); the same error from anywhere else, or
+    another error there, is an error. The buffer's frame comes from a module of that name."""
+    (tmp_path / "_async_message_buffer.py").write_text("def push(event):\n    event.set()\n")
+    spec = importlib.util.spec_from_file_location(
+        "vendor_buffer", tmp_path / "_async_message_buffer.py"
+    )
+    assert spec is not None and spec.loader is not None
+    buffer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(buffer)
+
+    class Racing:
+        def __init__(self, exc: Exception) -> None:
+            self.exc = exc
+
+        def set(self) -> None:
+            raise self.exc
+
+    def raised(fn: Callable[[], None]) -> Exception:
+        try:
+            fn()
+        except Exception as exc:
+            return exc
+        raise AssertionError("nothing raised")
+
+    def race() -> RuntimeError:  # a fresh one each time: a raised one keeps its traceback
+        return RuntimeError("deque mutated during iteration")
+
+    assert is_viser_event_race(raised(lambda: buffer.push(Racing(race()))))
+    assert not is_viser_event_race(raised(lambda: buffer.push(Racing(ValueError("x")))))
+    assert not is_viser_event_race(raised(lambda: Racing(race()).set()))
