@@ -298,12 +298,10 @@ class Viewer:
     def _redraw_all_next(self) -> None:
         """After a time with no browser: what was drawn then may be stale, and the tips and
         plot samples of that time were never taken. Draw everything on this tick."""
+        self._resend_next()
         self._last_t_ns = 0
-        self.arm.redraw_next()
-        self.gizmo.resync()
         self.traces.reset()
         self._plot.clear()
-        self._next_slow_s = 0.0
 
     def _sample_plots(self, state: TelemetryState, now: float) -> None:
         if self._plot and now - self._plot[-1][0] < PLOT_SAMPLE_S:

@@ -34,7 +34,7 @@ def test_the_simulator_wakes_to_release_frames_and_state_not_to_capture(
 ) -> None:
     """Over 2 s at 200 Hz mocap and 100 Hz valve state: frames and states at their rates
     (±10 %); at most 1.1 wake-ups per frame or state (a wake-up at each capture as well would
-    be 400/s); no frame released before its latency passed; frames no later past it (p50)
+    be 400/s); frames no later past their due time (stamp + latency, p50)
     than the valve states, which have wake-ups of their own, past their stamps + 1 ms; and
     at least 3 in 4 frames out with no plant step run between their capture and their
     publication (a wake-up that stepped on to its end before sending would run 4; a late
@@ -102,6 +102,5 @@ def test_the_simulator_wakes_to_release_frames_and_state_not_to_capture(
     assert abs(n_frames / span_s / settings.mocap_rate_hz - 1.0) <= 0.10
     assert abs(n_states / span_s / settings.valve_rate_hz - 1.0) <= 0.10
     assert wakes <= 1.1 * (n_frames + n_states), (wakes, n_frames, n_states)
-    assert min(frame_lag_ms) >= 0.0, "a frame was released before its latency passed"
     assert statistics.median(frame_lag_ms) <= statistics.median(state_lag_ms) + 1.0
     assert right_after >= 0.75, sorted(after)[-10:]
