@@ -163,6 +163,17 @@ class StatePublic(BaseModel):
     """`LoopStats.summary()`: steps, misses, compute/lateness/latency percentiles [µs]."""
 
 
+class LoopTimingPublic(BaseModel):
+    """`GET /api/loop/timing`: the loop's timing over its last steps run."""
+
+    steps_run: int
+    """How many steps the percentiles cover (fewer than asked while the window is short)."""
+    compute_us: dict[str, float | None]
+    """p50, p99, max of each step's compute [µs]."""
+    lateness_us: dict[str, float | None]
+    """p50, p99, max of each step's start after its tick [µs]."""
+
+
 class SceneObjectPublic(BaseModel):
     name: str
     kind: Literal["table", "object", "container"]

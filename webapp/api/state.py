@@ -7,12 +7,13 @@ import time
 from typing import Annotated, Any
 
 import msgspec
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from webapp.api.deps import ControlDep, RuntimeDep
-from webapp.api.schemas import StatePublic
+from webapp.api.schemas import LoopTimingPublic, StatePublic
 from webapp.core.control_loop import ControlLoop
+from webapp.core.loop_stats import LoopStats
 from webapp.core.runtime import Runtime
 
 router = APIRouter(tags=["state"])
@@ -83,6 +84,20 @@ async def state(
     the control loop's steps, misses and timing percentiles [µs] (at most 0.5 s old)."""
     body = await state_document(runtime, control, loop_summary)
     return Response(body, media_type="application/json")
+
+
+@router.get("/loop/timing", response_model=LoopTimingPublic)
+async def loop_timing(
+    control: ControlDep,
+    last: Annotated[
+        int, Query(ge=1, description="the newest steps run to cover")
+    ] = LoopStats.window,
+) -> LoopTimingPublic:
+    """Compute and start-lateness percentiles [µs] of the loop's last `last` steps run (at
+    most its window, 20 000 by default): the figures of a phase a script just timed, where
+    `GET /api/state` gives the whole window's."""
+    copy = control.stats.copy()  # on this thread; the percentiles on a worker's
+    return LoopTimingPublic(**await asyncio.to_thread(copy.timing, last))
 
 
 class AnswerStateFirst:

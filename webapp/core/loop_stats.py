@@ -5,6 +5,7 @@ latency over a window, and the counters (steps, misses, errors, holds) the API a
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -58,17 +59,22 @@ class LoopStats:
             getattr(out, name).extend(getattr(self, name))
         return out
 
-    def summary(self) -> dict[str, Any]:
-        def pct(values: deque[float]) -> dict[str, float | None]:
-            if not values:
-                return {"p50": None, "p99": None, "max": None}
-            arr = np.fromiter(values, float)
-            return {
-                "p50": float(np.percentile(arr, 50)),
-                "p99": float(np.percentile(arr, 99)),
-                "max": float(arr.max()),
-            }
+    def timing(self, last: int) -> dict[str, Any]:
+        """Compute and start-lateness percentiles [µs] of the last `last` steps run (fewer
+        while the window holds fewer): a phase's own figures, where `summary` gives the
+        whole window's. Each step run has one sample of each (mocap → command has one only
+        per fresh frame, so it is not here)."""
+        if last < 1:
+            raise ValueError(f"last must be at least 1 step, got {last}")
+        n = min(last, len(self.compute_us))
+        return {
+            "steps_run": n,
+            "compute_us": _percentiles(list(self.compute_us)[-n:] if n else []),
+            "lateness_us": _percentiles(list(self.lateness_us)[-n:] if n else []),
+        }
 
+    def summary(self) -> dict[str, Any]:
+        pct = _percentiles
         return {
             "scheduling": self.scheduling,
             "link_scheduling": self.link_scheduling,
@@ -81,3 +87,15 @@ class LoopStats:
             "lateness_us": pct(self.lateness_us),
             "mocap_to_command_us": pct(self.latency_us),
         }
+
+
+def _percentiles(values: Iterable[float]) -> dict[str, float | None]:
+    """p50, p99 and max of `values` (None each when there are none)."""
+    arr = np.fromiter(values, float)
+    if not arr.size:
+        return {"p50": None, "p99": None, "max": None}
+    return {
+        "p50": float(np.percentile(arr, 50)),
+        "p99": float(np.percentile(arr, 99)),
+        "max": float(arr.max()),
+    }

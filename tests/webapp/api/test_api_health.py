@@ -64,6 +64,26 @@ def test_state_has_every_telemetry_field_and_loop_stats(http: httpx.Client) -> N
         assert loop[key].startswith(("SCHED_FIFO ", "SCHED_OTHER (SCHED_FIFO refused")), loop
 
 
+def test_loop_timing_gives_the_newest_steps_percentiles(http: httpx.Client) -> None:
+    """`GET /api/loop/timing?last=N`: compute and lateness over the loop's last N steps run
+    (what `sopra bench --only served` reports per phase), clipped to its window; a `last`
+    that is not a positive integer is a 422 that says which parameter."""
+    r = http.get("/api/loop/timing", params={"last": 50})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["steps_run"] == 50
+    for key in ("compute_us", "lateness_us"):
+        p = body[key]
+        assert 0 < p["p50"] <= p["p99"] <= p["max"], body
+    whole = http.get("/api/loop/timing", params={"last": 10**9}).json()
+    assert 50 < whole["steps_run"] <= 20000
+    assert http.get("/api/loop/timing").json()["steps_run"] >= whole["steps_run"]
+    for bad in ("0", "-3", "ten", "1.5"):
+        r = http.get("/api/loop/timing", params={"last": bad})
+        assert r.status_code == 422, (bad, r.text)
+        assert "last" in r.text
+
+
 def test_state_is_answered_before_the_app_with_the_routes_document(live: LiveServer) -> None:
     """`GET /api/state` is answered by `AnswerStateFirst` in front of FastAPI, with the
     document the route builds for the same state; any other request goes on to the app."""

@@ -339,6 +339,31 @@ def test_loop_stats_count_and_copy() -> None:
     assert copy.summary()["deadline_miss_fraction"] == 0.75
 
 
+def test_loop_stats_timing_covers_the_newest_steps_only() -> None:
+    """`timing(last)`: a phase's own percentiles (the newest `last` steps run), where the
+    whole window's would mix in the phases before it; clipped to the window, never empty
+    of meaning (None before any step), and `last` < 1 refused."""
+    stats = LoopStats(window=100)
+    assert stats.timing(10) == {
+        "steps_run": 0,
+        "compute_us": {"p50": None, "p99": None, "max": None},
+        "lateness_us": {"p50": None, "p99": None, "max": None},
+    }
+    for k in range(150):  # 50 fall out of the window; then a slower phase of 20 steps
+        stats.compute_us.append(1000.0 if k >= 130 else 100.0)
+        stats.lateness_us.append(float(k))
+    phase = stats.timing(20)
+    assert phase["steps_run"] == 20
+    assert phase["compute_us"] == {"p50": 1000.0, "p99": 1000.0, "max": 1000.0}
+    assert phase["lateness_us"]["p50"] == pytest.approx(139.5)
+    assert stats.summary()["compute_us"]["p50"] == 100.0  # the window's: mostly before it
+    whole = stats.timing(10**6)
+    assert whole["steps_run"] == 100 and whole["lateness_us"]["max"] == 149.0
+    assert whole["compute_us"] == stats.summary()["compute_us"]
+    with pytest.raises(ValueError, match="at least 1"):
+        stats.timing(0)
+
+
 def test_messages_stamped_after_the_step_began_are_age_zero(stepper: Stepper) -> None:
     """A frame or valve state stamped on a Zenoh thread after the step took its time (a race
     that made the telemetry's validation raise in `POST /api/estop`) is fresh: age 0, and
