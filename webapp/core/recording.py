@@ -232,12 +232,14 @@ class Recorder:
         self._encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
 
     # --- producers (any thread) -------------------------------------------------------------
-    def record(self, channel: str, msg: Any) -> None:
+    def record(self, channel: str, msg: Any, monotonic_ns: int | None = None) -> None:
         """Queue `msg` (a wire message, a record Struct, or JSON-like values) on `channel`.
 
-        Costs the caller about a microsecond (two clock reads and a deque append, no lock,
-        no wake-up); does nothing before `start()` or after `close()`. The message must not
-        be mutated afterwards (it is encoded later)."""
+        `monotonic_ns`: when it happened (`time.monotonic_ns`), e.g. a message's arrival on
+        a Zenoh thread before the loop took it; both of its clocks are then of that moment.
+        Default: now. Costs the caller about a microsecond (two clock reads and a deque
+        append, no lock, no wake-up); does nothing before `start()` or after `close()`. The
+        message must not be mutated afterwards (it is encoded later)."""
         q = self._queue
         if q is None:
             return
@@ -245,7 +247,12 @@ class Recorder:
         if len(q) >= self.max_queue:  # the writer is stuck: lose messages, not memory
             self._dropped += 1
             return
-        q.append((channel, next(counter), time.time_ns(), time.monotonic_ns(), msg))
+        wall_ns, now_ns = time.time_ns(), time.monotonic_ns()
+        if monotonic_ns is None:
+            monotonic_ns = now_ns
+        else:
+            wall_ns -= now_ns - monotonic_ns
+        q.append((channel, next(counter), wall_ns, monotonic_ns, msg))
 
     def command(self, command: str, **args: Any) -> None:
         """Record a command received, attributed to the current `as_client` label."""

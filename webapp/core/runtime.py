@@ -190,8 +190,10 @@ class Runtime:
                 self.description.n_channels,
                 asyncio.get_running_loop(),
                 on_alive=self._on_alive,
-                on_mocap=lambda frame, _t: self.recorder.record("mocap/frame", frame),
-                on_valve_state=lambda state, _t: self.recorder.record("valves/state", state),
+                # Recorded at their arrival (the link's default clock is time.monotonic_ns),
+                # not at the tick that took them.
+                on_mocap=lambda frame, t: self.recorder.record("mocap/frame", frame, t),
+                on_valve_state=lambda state, t: self.recorder.record("valves/state", state, t),
                 info=self.reach_info(),
             )
             # Zenoh's threads start with the first session: they inherit FIFO below the loop.

@@ -244,3 +244,23 @@ def test_numpy_values_are_recorded(tmp_path: Path) -> None:
     rec.close()
     (msg,) = read_recording(recording_files(tmp_path)[0])
     assert msg.data["msg"]["args"] == {"position_m": [0.0, 0.1, -0.3], "gain": 2.0}
+
+
+def test_a_message_is_stamped_when_it_happened_if_told(tmp_path: Path) -> None:
+    """`record(..., monotonic_ns=t)`: a message that arrived earlier (on a Zenoh thread, before
+    the loop took it) carries that moment on both clocks; without it, the moment of the call."""
+    rec = Recorder()
+    rec.start(tmp_path)
+    wall_before, mono_before = time.time_ns(), time.monotonic_ns()
+    arrived_ns = mono_before - 4_000_000  # 4 ms ago
+    rec.record("mocap/frame", _frame(1), arrived_ns)
+    rec.record("mocap/frame", _frame(2))
+    wall_after = time.time_ns()
+    rec.close()
+    early, now = read_recording(recording_files(tmp_path)[0])
+    assert early.data["monotonic_ns"] == arrived_ns
+    # The wall clock of that moment: 4 ms before `wall_before` (within the clocks' reads).
+    assert abs(early.log_time_ns - (wall_before - 4_000_000)) < 200_000
+    assert early.data["t_ns"] == early.log_time_ns
+    assert now.data["monotonic_ns"] >= mono_before
+    assert wall_before <= now.log_time_ns <= wall_after
