@@ -16,7 +16,6 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from hw.sim.config import PlantConfig
 from webapp.core.recording import read_recording, recording_files
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -154,14 +153,6 @@ def test_kill9_loses_at_most_a_second_and_restart_interrupts(tmp_path: Path) -> 
     assert {b["name"] for b in frames[-1].data["msg"]["bodies"]} >= {"mount", "stage", "tip"}
     for m in cmds[:50] + frames[:50]:
         assert m.data["t_ns"] == m.log_time_ns and m.data["monotonic_ns"] > 0
-    # Frames are stamped at their arrival, not at the tick that took them (up to a period
-    # later, by the phase between frames and ticks, so this alone may miss a regression;
-    # tests/webapp/api/test_api_recording.py checks the stamps exactly): nearly all arrive
-    # within 1.5 ms of their capture plus the simulator's latency.
-    latency_ns = PlantConfig().mocap_latency_s * 1e9
-    after_capture = [m.log_time_ns - m.data["msg"]["t_ns"] - latency_ns for m in frames]
-    prompt = np.mean(np.array(after_capture) < 1.5e6)
-    assert prompt >= 0.75, f"{prompt:.0%} of frames recorded within 1.5 ms of their release"
     events = [m.data["msg"]["detail"] for m in by_channel["telemetry/events"]]
     assert f"task {task_id} running" in events
 

@@ -96,8 +96,8 @@ async def loop_timing(
     """Compute and start-lateness percentiles [µs] of the loop's last `last` steps run (at
     most its window, 20 000 by default): the figures of a phase a script just timed, where
     `GET /api/state` gives the whole window's."""
-    copy = control.stats.copy()  # on this thread; the percentiles on a worker's
-    return LoopTimingPublic(**await asyncio.to_thread(copy.timing, last))
+    # On a worker thread: it reads only the newest samples, the percentiles hold the GIL.
+    return LoopTimingPublic(**await asyncio.to_thread(control.stats.timing, last))
 
 
 class AnswerStateFirst:

@@ -26,9 +26,10 @@ from webapp.bench.api_load import _request, _viewer_client, served
 from webapp.bench.loop import FloorProcess, bench_control_step
 
 PHASE_STEPS_COVERED = 0.9
-"""The share of a phase's steps its compute figure covers, the newest: the counters the
-phase is taken from are up to 0.5 s old, and a skipped tick counts as a step, so this stays
-inside the phase (the loop's own window spans the phases before it)."""
+"""The share of a phase's ticks its compute figure covers, the newest, asked for as the
+phase ends: the margin keeps the window inside the phase when the loop ran fewer steps
+than ticks (a late step skips ticks) or the request came late (the loop's own window of
+20 000 steps spans the phases before it)."""
 
 
 def _cpu_s(pid: int) -> float:
@@ -59,7 +60,9 @@ class ServedPhase:
     floor_fraction: float
     """Late wake-ups of a bare process ticking beside it at the same rate and priority."""
     compute_p50_us: float
-    """The loop's step compute p50 over the phase's steps (`PHASE_STEPS_COVERED` of them)."""
+    """The loop's step compute p50 over the phase's own steps [µs]."""
+    compute_steps: int
+    """The steps that figure covers (`PHASE_STEPS_COVERED` of the phase's ticks)."""
     stale_holds_per_min: float
     viewer_frames_per_s: float
     viewer_kbytes_per_s: float
@@ -128,6 +131,8 @@ async def _phase(
         await asyncio.sleep(seconds)
         elapsed = time.monotonic() - t0
         cpu1 = [_cpu_s(p) for p in pids]
+        covered = max(1, int(PHASE_STEPS_COVERED * elapsed * rate_hz))
+        timing = json.loads(_request(api_port, f"/api/loop/timing?last={covered}")[1])
         after = json.loads(_request(api_port, "/api/state")[1])["loop"]
         floor_fraction = float((await floor.result())["deadline_miss_fraction"])
     finally:
@@ -137,8 +142,6 @@ async def _phase(
             await viewer
     steps = after["steps"] - before["steps"]
     misses = after["misses"] - before["misses"]
-    covered = max(1, int(PHASE_STEPS_COVERED * steps))
-    timing = json.loads(_request(api_port, f"/api/loop/timing?last={covered}")[1])
     server_cpu, sim_cpu = (100.0 * (b - a) / elapsed for a, b in zip(cpu0, cpu1, strict=True))
     return ServedPhase(
         name=name,
@@ -150,6 +153,7 @@ async def _phase(
         deadline_miss_fraction=misses / steps if steps else 0.0,
         floor_fraction=floor_fraction,
         compute_p50_us=float(timing["compute_us"]["p50"]),
+        compute_steps=int(timing["steps_run"]),
         stale_holds_per_min=60.0 * (after["stale_holds"] - before["stale_holds"]) / elapsed,
         viewer_frames_per_s=len(received) / elapsed,
         viewer_kbytes_per_s=sum(received) / elapsed / 1e3,

@@ -4,6 +4,7 @@ latency over a window, and the counters (steps, misses, errors, holds) the API a
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -66,11 +67,15 @@ class LoopStats:
         per fresh frame, so it is not here)."""
         if last < 1:
             raise ValueError(f"last must be at least 1 step, got {last}")
-        n = min(last, len(self.compute_us))
+        last = min(last, self.window)  # any int may come from a query string
+        # Only the newest samples, taken from the end: list(islice(...)) runs in C, so the
+        # loop's thread cannot append in between (the GIL), and nothing else is copied.
+        compute = list(itertools.islice(reversed(self.compute_us), last))
+        lateness = list(itertools.islice(reversed(self.lateness_us), last))
         return {
-            "steps_run": n,
-            "compute_us": _percentiles(list(self.compute_us)[-n:] if n else []),
-            "lateness_us": _percentiles(list(self.lateness_us)[-n:] if n else []),
+            "steps_run": len(compute),
+            "compute_us": _percentiles(compute),
+            "lateness_us": _percentiles(lateness),
         }
 
     def summary(self) -> dict[str, Any]:

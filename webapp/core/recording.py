@@ -6,9 +6,11 @@ runtime received, with the client and a per-server command seq), `api/requests` 
 mutating REST request and its status), `valves/cmd`, `valves/state`, `mocap/frame`,
 `telemetry/state` and `telemetry/events` (mode changes, faults, task transitions).
 Each message is an envelope `{"rec_seq", "t_ns", "monotonic_ns", "msg"}`: a gap-free
-counter per channel (also the MCAP `sequence`), the wall clock and the monotonic clock at
-recording [ns], and the message itself. MCAP `log_time` is the wall clock at recording,
-`publish_time` the message's own `t_ns` when it has one.
+counter per channel (also the MCAP `sequence`), the wall clock and the monotonic clock [ns]
+of the message's arrival (`mocap/frame` and `valves/state`, stamped on the link's Zenoh
+thread; the wall clock then follows from the monotonic one at recording) or else of its
+recording, and the message itself. MCAP `log_time` is that wall clock, `publish_time` the
+message's own `t_ns` when it has one.
 
 `record()` is what producers call, the control loop among them: it stamps the clocks and
 appends a tuple to a deque (about a microsecond, and it never wakes another thread); one
@@ -124,6 +126,10 @@ def as_client(label: str, seq: int | None = None) -> Iterator[None]:
         client_seq.reset(t2)
 
 
+WALL_STAMP = "wall clock at arrival (mocap/frame, valves/state) or at recording [ns]"
+MONOTONIC_STAMP = "monotonic clock at arrival (mocap/frame, valves/state) or at recording [ns]"
+
+
 def envelope_schema(channel: str) -> dict[str, Any]:
     """JSON schema of a channel's messages (the envelope around its `msg`)."""
     (ref,), defs = msgspec.json.schema_components([CHANNEL_TYPES[channel]])
@@ -133,8 +139,8 @@ def envelope_schema(channel: str) -> dict[str, Any]:
         "type": "object",
         "properties": {
             "rec_seq": {"type": "integer", "description": "gap-free counter of this channel"},
-            "t_ns": {"type": "integer", "description": "wall clock at recording [ns]"},
-            "monotonic_ns": {"type": "integer", "description": "monotonic clock [ns]"},
+            "t_ns": {"type": "integer", "description": WALL_STAMP},
+            "monotonic_ns": {"type": "integer", "description": MONOTONIC_STAMP},
             "msg": ref,
         },
         "required": ["rec_seq", "t_ns", "monotonic_ns", "msg"],
@@ -232,7 +238,7 @@ class Recorder:
         self._encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
 
     # --- producers (any thread) -------------------------------------------------------------
-    def record(self, channel: str, msg: Any, monotonic_ns: int | None = None) -> None:
+    def record(self, channel: str, msg: Any, *, monotonic_ns: int | None = None) -> None:
         """Queue `msg` (a wire message, a record Struct, or JSON-like values) on `channel`.
 
         `monotonic_ns`: when it happened (`time.monotonic_ns`), e.g. a message's arrival on
@@ -384,7 +390,7 @@ class RecordedMessage(NamedTuple):
     seq: int
     """The channel's gap-free counter (MCAP sequence)."""
     log_time_ns: int
-    """Wall clock at recording [ns]."""
+    """Wall clock at arrival (frames, valve states) or recording (the rest) [ns]."""
     publish_time_ns: int
     """The message's own `t_ns` when it has one, else log_time_ns [ns]."""
     data: dict[str, Any]

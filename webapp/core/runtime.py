@@ -190,10 +190,15 @@ class Runtime:
                 self.description.n_channels,
                 asyncio.get_running_loop(),
                 on_alive=self._on_alive,
-                # Recorded at their arrival (the link's default clock is time.monotonic_ns),
-                # not at the tick that took them.
-                on_mocap=lambda frame, t: self.recorder.record("mocap/frame", frame, t),
-                on_valve_state=lambda state, t: self.recorder.record("valves/state", state, t),
+                # Recorded at their arrival, not at the tick that took them: the link stamps
+                # arrivals on the clock the recorder takes.
+                clock_ns=time.monotonic_ns,
+                on_mocap=lambda frame, t: self.recorder.record(
+                    "mocap/frame", frame, monotonic_ns=t
+                ),
+                on_valve_state=lambda state, t: self.recorder.record(
+                    "valves/state", state, monotonic_ns=t
+                ),
                 info=self.reach_info(),
             )
             # Zenoh's threads start with the first session: they inherit FIFO below the loop.

@@ -22,8 +22,8 @@ def test_frames_and_valve_states_are_recorded_at_their_arrival(
     live.call(lambda: runtime.recorder.start(tmp_path))
     try:
         arrivals: dict[tuple[str, int, int], int] = {}  # (channel, seq, t_ns) → arrival_ns
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
+        deadline = time.monotonic() + 10.0  # 1 s here; more on a loaded machine
+        while len(arrivals) < 200 and time.monotonic() < deadline:
             for name, latest in (
                 ("mocap/frame", link.latest_mocap),
                 ("valves/state", link.latest_valve_state),
@@ -40,6 +40,7 @@ def test_frames_and_valve_states_are_recorded_at_their_arrival(
     }
     seen = [key for key in arrivals if key in recorded]
     assert {key[0] for key in seen} == {"mocap/frame", "valves/state"}, arrivals
-    assert len(seen) > 100, f"only {len(seen)} of {len(arrivals)} messages in the recording"
+    # All but a few, taken from the link as the recorder started or closed, are recorded.
+    assert len(seen) >= max(150, len(arrivals) - 4), f"{len(seen)} of {len(arrivals)} recorded"
     wrong = {key: recorded[key] - arrivals[key] for key in seen if recorded[key] != arrivals[key]}
     assert not wrong, f"recorded later than their arrival by [ns]: {wrong}"

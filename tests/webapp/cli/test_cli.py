@@ -174,7 +174,10 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert served["isolated_step_p50_us"] > 0 and served["paced_step_p50_us"] > 0
     for phase in ("idle", "one_viewer"):
         assert served[phase]["steps"] > 0 and 0 <= served[phase]["server_cpu_pct"] <= 200
-        assert served[phase]["compute_p50_us"] > 0  # of the phase's own steps
+        # Compute of the phase's own steps: fewer than its ticks, most of them.
+        assert served[phase]["compute_p50_us"] > 0
+        phase_ticks = served[phase]["steps"]
+        assert 0.5 * phase_ticks < served[phase]["compute_steps"] < phase_ticks
     assert served["one_viewer"]["viewer_frames_per_s"] > 0
     assert doc["festo_cycle_us"]["p50"] > 0 and doc["festo_cycle_us"]["baseline_p50"] > 0
     assert doc["qualisys_frame_us"]["p50"] > 0 and doc["qualisys_frame_us"]["peer_delivered"] > 0

@@ -357,7 +357,7 @@ def test_loop_stats_timing_covers_the_newest_steps_only() -> None:
     assert phase["compute_us"] == {"p50": 1000.0, "p99": 1000.0, "max": 1000.0}
     assert phase["lateness_us"]["p50"] == pytest.approx(139.5)
     assert stats.summary()["compute_us"]["p50"] == 100.0  # the window's: mostly before it
-    whole = stats.timing(10**6)
+    whole = stats.timing(10**30)  # beyond any index: a query string may carry it
     assert whole["steps_run"] == 100 and whole["lateness_us"]["max"] == 149.0
     assert whole["compute_us"] == stats.summary()["compute_us"]
     with pytest.raises(ValueError, match="at least 1"):

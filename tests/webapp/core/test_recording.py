@@ -253,7 +253,7 @@ def test_a_message_is_stamped_when_it_happened_if_told(tmp_path: Path) -> None:
     rec.start(tmp_path)
     wall_before, mono_before = time.time_ns(), time.monotonic_ns()
     arrived_ns = mono_before - 4_000_000  # 4 ms ago
-    rec.record("mocap/frame", _frame(1), arrived_ns)
+    rec.record("mocap/frame", _frame(1), monotonic_ns=arrived_ns)
     rec.record("mocap/frame", _frame(2))
     wall_after = time.time_ns()
     rec.close()
