@@ -79,7 +79,6 @@ class LoopStats:
         }
 
     def summary(self) -> dict[str, Any]:
-        pct = _percentiles
         return {
             "scheduling": self.scheduling,
             "link_scheduling": self.link_scheduling,
@@ -88,9 +87,9 @@ class LoopStats:
             "step_errors": self.step_errors,
             "stale_holds": self.stale_holds,
             "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
-            "compute_us": pct(self.compute_us),
-            "lateness_us": pct(self.lateness_us),
-            "mocap_to_command_us": pct(self.latency_us),
+            "compute_us": _percentiles(self.compute_us),
+            "lateness_us": _percentiles(self.lateness_us),
+            "mocap_to_command_us": _percentiles(self.latency_us),
         }
 
 
