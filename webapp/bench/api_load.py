@@ -141,8 +141,17 @@ async def _viewer_client(port: int, stop: asyncio.Event, received: list[int]) ->
 
 def _loop_counters(port: int) -> tuple[int, int]:
     """(steps, misses) of the server's control loop."""
-    loop = json.loads(_request(port, "/api/state")[1])["loop"]
+    loop = get_json(port, "/api/state")["loop"]
     return int(loop["steps"]), int(loop["misses"])
+
+
+def get_json(port: int, path: str) -> Any:
+    """The JSON document of one GET that must answer 200 (else a RuntimeError with the
+    status and the server's answer, which names what went wrong)."""
+    status, body = _request(port, path)
+    if status != 200:
+        raise RuntimeError(f"GET {path} answered {status}: {body.decode(errors='replace')}")
+    return json.loads(body)
 
 
 def _request(port: int, path: str) -> tuple[int, bytes]:

@@ -14,7 +14,6 @@ and the frames and bytes the viewer client received.
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import subprocess
 import time
@@ -22,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from control import load_robot
-from webapp.bench.api_load import _request, _viewer_client, served
+from webapp.bench.api_load import _viewer_client, get_json, served
 from webapp.bench.loop import FloorProcess, bench_control_step
 
 PHASE_STEPS_COVERED = 0.9
@@ -125,15 +124,15 @@ async def _phase(
     floor = FloorProcess(rate_hz, seconds, realtime)
     try:
         await floor.start()
-        before = json.loads(_request(api_port, "/api/state")[1])["loop"]
+        before = get_json(api_port, "/api/state")["loop"]
         cpu0 = [_cpu_s(p) for p in pids]
         t0 = time.monotonic()
         await asyncio.sleep(seconds)
         elapsed = time.monotonic() - t0
         cpu1 = [_cpu_s(p) for p in pids]
         covered = max(1, int(PHASE_STEPS_COVERED * elapsed * rate_hz))
-        timing = json.loads(_request(api_port, f"/api/loop/timing?last={covered}")[1])
-        after = json.loads(_request(api_port, "/api/state")[1])["loop"]
+        timing = get_json(api_port, f"/api/loop/timing?last={covered}")
+        after = get_json(api_port, "/api/state")["loop"]
         floor_fraction = float((await floor.result())["deadline_miss_fraction"])
     finally:
         floor.close()
@@ -184,7 +183,7 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
             return idle, viewer
 
         idle, one_viewer = asyncio.run(phases())
-        loop: dict[str, Any] = json.loads(_request(api_port, "/api/state")[1])["loop"]
+        loop: dict[str, Any] = get_json(api_port, "/api/state")["loop"]
     return ServedBench(
         rate_hz=rate_hz,
         scheduling=loop["scheduling"],

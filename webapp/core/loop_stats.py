@@ -4,7 +4,6 @@ latency over a window, and the counters (steps, misses, errors, holds) the API a
 
 from __future__ import annotations
 
-import itertools
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -68,10 +67,11 @@ class LoopStats:
         if last < 1:
             raise ValueError(f"last must be at least 1 step, got {last}")
         last = min(last, self.window)  # any int may come from a query string
-        # Only the newest samples, taken from the end: list(islice(...)) runs in C, so the
-        # loop's thread cannot append in between (the GIL), and nothing else is copied.
-        compute = list(itertools.islice(reversed(self.compute_us), last))
-        lateness = list(itertools.islice(reversed(self.lateness_us), last))
+        # The newest samples, each window read in one C call, which the loop's thread cannot
+        # enter with an append (the GIL). An iterator made in one call and read in the next
+        # would raise "deque mutated during iteration" when the loop appends in between.
+        compute = deque(self.compute_us, maxlen=last)
+        lateness = deque(self.lateness_us, maxlen=last)
         return {
             "steps_run": len(compute),
             "compute_us": _percentiles(compute),

@@ -3,6 +3,8 @@ mocap, the safe latch, re-arm, valve-bridge loss, the tick rule, errors in a ste
 
 from __future__ import annotations
 
+import sys
+import threading
 from collections import deque
 
 import numpy as np
@@ -362,6 +364,33 @@ def test_loop_stats_timing_covers_the_newest_steps_only() -> None:
     assert whole["compute_us"] == stats.summary()["compute_us"]
     with pytest.raises(ValueError, match="at least 1"):
         stats.timing(0)
+
+
+def test_loop_stats_timing_reads_while_the_loop_appends() -> None:
+    """`timing` runs on a worker thread while the loop's thread appends to the same windows:
+    it must never see a window change under it (an iterator made in one call and read in
+    the next raised "deque mutated during iteration" here within 1 500 reads, five times of
+    five, and in the served bench once)."""
+    stats = LoopStats(window=1000)
+    stop = threading.Event()
+
+    def loop_thread() -> None:
+        while not stop.is_set():
+            stats.compute_us.append(1.0)
+            stats.lateness_us.append(2.0)
+
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # hand the GIL over often: many chances to land in between
+    appender = threading.Thread(target=loop_thread)
+    appender.start()
+    try:
+        for _ in range(3_000):
+            assert stats.timing(500)["steps_run"] <= 500
+    finally:
+        stop.set()
+        appender.join()
+        sys.setswitchinterval(previous)
+    assert stats.timing(500)["compute_us"]["p50"] == 1.0
 
 
 def test_messages_stamped_after_the_step_began_are_age_zero(stepper: Stepper) -> None:
