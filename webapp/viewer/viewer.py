@@ -47,6 +47,7 @@ from webapp.viewer.status import status_markdown
 from webapp.viewer.target_gizmo import TargetGizmo
 from webapp.viewer.traces import TraceView, active_trajectory
 from webapp.viewer.viewer_access import ViewerAccess, notify
+from webapp.viewer.viser_race import is_viser_event_race
 from webapp.viewer.workspace_view import WorkspaceView
 
 log = logging.getLogger(__name__)
@@ -55,22 +56,6 @@ PLOT_SAMPLE_S = 0.04
 SLOW_PERIOD_S = 0.2
 """Plots, status, objects, trace and checkbox sync are refreshed at 5 Hz."""
 STATS_WINDOW_S = 2.0
-
-
-def is_viser_event_race(exc: BaseException) -> bool:
-    """`exc` is viser's own race: viser 1.1 sets its message buffer's asyncio.Event from the
-    writing thread as well as through the event loop, and the first, from the viewer's update
-    thread, now and then meets the loop thread changing the event's waiters (RuntimeError:
-    deque mutated during iteration, seen under two CPU hogs). The message is buffered by
-    then and the next write wakes the sender; only the rest of that tick is lost."""
-    if not isinstance(exc, RuntimeError):
-        return False
-    frames = traceback.extract_tb(exc.__traceback__)
-    return (
-        len(frames) >= 2
-        and frames[-1].name == "set"
-        and Path(frames[-2].filename).name == "_async_message_buffer.py"
-    )
 
 
 def describe_error(exc: BaseException) -> str:

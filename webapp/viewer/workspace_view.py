@@ -9,6 +9,7 @@ disabled with a note. Both surfaces are computed once, in a background thread wi
 
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 import threading
@@ -21,6 +22,7 @@ import viser
 
 from control.description import RobotDescription
 from control.model import Robot
+from webapp.viewer.viser_race import through_viser_race
 
 log = logging.getLogger(__name__)
 HIDDEN, WITH, WITHOUT, BOTH = "hidden", "with prismatic", "without prismatic", "both"
@@ -102,17 +104,20 @@ class WorkspaceView:
             if self._stopped.is_set():
                 return
             for prismatic, mesh in surfaces.items():
-                self.meshes[prismatic] = self.server.scene.add_mesh_simple(
-                    f"/workspace/{'with' if prismatic else 'without'}_prismatic",
-                    np.asarray(mesh.vertices, dtype=np.float32),
-                    np.asarray(mesh.faces, dtype=np.uint32),
-                    color=COLOURS[prismatic],
-                    opacity=OPACITY[prismatic],
-                    side="double",
-                    flat_shading=False,
-                    cast_shadow=False,
-                    receive_shadow=False,
-                    visible=False,
+                self.meshes[prismatic] = through_viser_race(
+                    functools.partial(
+                        self.server.scene.add_mesh_simple,
+                        f"/workspace/{'with' if prismatic else 'without'}_prismatic",
+                        np.asarray(mesh.vertices, dtype=np.float32),
+                        np.asarray(mesh.faces, dtype=np.uint32),
+                        color=COLOURS[prismatic],
+                        opacity=OPACITY[prismatic],
+                        side="double",
+                        flat_shading=False,
+                        cast_shadow=False,
+                        receive_shadow=False,
+                        visible=False,
+                    )
                 )
             self.seconds = time.perf_counter() - t0
             self.note = (
@@ -133,7 +138,8 @@ class WorkspaceView:
 
     def _apply(self) -> None:
         for prismatic, mesh in self.meshes.items():
-            mesh.visible = self.choice == BOTH or self.choice == (WITH if prismatic else WITHOUT)
+            visible = self.choice == BOTH or self.choice == (WITH if prismatic else WITHOUT)
+            through_viser_race(functools.partial(setattr, mesh, "visible", visible))
 
 
 def _volume_cm3(mesh: Any) -> str:

@@ -26,7 +26,8 @@ from webapp.viewer.commands import Commands
 from webapp.viewer.redraw import check_rate_hz
 from webapp.viewer.status import status_markdown
 from webapp.viewer.traces import TRACE_STEP_M, TraceView, active_trajectory, polyline_segments
-from webapp.viewer.viewer import describe_error, is_viser_event_race
+from webapp.viewer.viewer import describe_error
+from webapp.viewer.viser_race import RACE_ATTEMPTS, is_viser_event_race, through_viser_race
 from webapp.viewer.workspace_view import BOTH, HIDDEN, WITH, WITHOUT, WorkspaceView
 
 DESCRIPTION = load_description()
@@ -291,10 +292,23 @@ def test_an_update_error_is_described_by_its_type_message_and_place() -> None:
     assert describe_error(KeyError("k")) == "KeyError: 'k'"  # never raised: no place
 
 
-def test_only_viser_s_own_event_race_is_told_apart_from_an_error(tmp_path: Path) -> None:
-    """A RuntimeError raised in an Event's `set` called from viser's message buffer is
-    viser's race (not counted as a viewer error); the same error from anywhere else, or
-    another error there, is an error. The buffer's frame comes from a module of that name."""
+class Racing:
+    """An asyncio.Event stand-in whose `set` raises `exc`, as viser's does in its race."""
+
+    def __init__(self, exc: Exception) -> None:
+        self.exc = exc
+
+    def set(self) -> None:
+        raise self.exc
+
+
+def race() -> RuntimeError:  # a fresh one each time: a raised one keeps its traceback
+    return RuntimeError("deque mutated during iteration")
+
+
+@pytest.fixture
+def viser_buffer(tmp_path: Path) -> types.ModuleType:
+    """A module named as viser's message buffer, whose `push(event)` sets the event."""
     (tmp_path / "_async_message_buffer.py").write_text("def push(event):\n    event.set()\n")
     spec = importlib.util.spec_from_file_location(
         "vendor_buffer", tmp_path / "_async_message_buffer.py"
@@ -302,13 +316,15 @@ def test_only_viser_s_own_event_race_is_told_apart_from_an_error(tmp_path: Path)
     assert spec is not None and spec.loader is not None
     buffer = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(buffer)
+    return buffer
 
-    class Racing:
-        def __init__(self, exc: Exception) -> None:
-            self.exc = exc
 
-        def set(self) -> None:
-            raise self.exc
+def test_only_viser_s_own_event_race_is_told_apart_from_an_error(
+    viser_buffer: types.ModuleType,
+) -> None:
+    """A RuntimeError raised in an Event's `set` called from viser's message buffer is
+    viser's race (not counted as a viewer error); the same error from anywhere else, or
+    another error there, is an error. The buffer's frame comes from a module of that name."""
 
     def raised(fn: Callable[[], None]) -> Exception:
         try:
@@ -317,9 +333,56 @@ def test_only_viser_s_own_event_race_is_told_apart_from_an_error(tmp_path: Path)
             return exc
         raise AssertionError("nothing raised")
 
-    def race() -> RuntimeError:  # a fresh one each time: a raised one keeps its traceback
-        return RuntimeError("deque mutated during iteration")
-
-    assert is_viser_event_race(raised(lambda: buffer.push(Racing(race()))))
-    assert not is_viser_event_race(raised(lambda: buffer.push(Racing(ValueError("x")))))
+    assert is_viser_event_race(raised(lambda: viser_buffer.push(Racing(race()))))
+    assert not is_viser_event_race(raised(lambda: viser_buffer.push(Racing(ValueError("x")))))
     assert not is_viser_event_race(raised(lambda: Racing(race()).set()))
+
+
+def test_a_write_cut_short_by_viser_s_race_is_written_again(
+    viser_buffer: types.ModuleType,
+) -> None:
+    """`through_viser_race` writes again after viser's race and returns the write's result;
+    any other error is raised at once, and a race that keeps coming after the last attempt."""
+    calls: list[int] = []
+
+    def write(races: int, error: Exception | None = None) -> str:
+        calls.append(1)
+        if error is not None:
+            raise error
+        if len(calls) <= races:
+            viser_buffer.push(Racing(race()))
+        return "handle"
+
+    assert through_viser_race(lambda: write(races=1)) == "handle" and len(calls) == 2
+    calls.clear()
+    with pytest.raises(RuntimeError, match="mutated"):
+        through_viser_race(lambda: write(races=99))
+    assert len(calls) == RACE_ATTEMPTS
+    calls.clear()
+    with pytest.raises(RuntimeError, match="not a race"):
+        through_viser_race(lambda: write(races=0, error=RuntimeError("not a race")))
+    assert len(calls) == 1
+
+
+def test_workspace_surfaces_are_added_through_viser_s_race(
+    server: viser.ViserServer, viser_buffer: types.ModuleType, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The workspace thread writes to viser off its loop; when viser's race cuts the first
+    add of each surface short (after the mesh was sent), the thread writes it again and
+    finishes: both meshes, ready, the volumes in the note (it used to stop at "computing…")."""
+    add = server.scene.add_mesh_simple
+    raced: list[str] = []
+
+    def add_racing_once(name: str, *args: Any, **kwargs: Any) -> viser.MeshHandle:
+        handle = add(name, *args, **kwargs)
+        if name not in raced:
+            raced.append(name)
+            viser_buffer.push(Racing(race()))
+        return handle
+
+    monkeypatch.setattr(server.scene, "add_mesh_simple", add_racing_once)
+    view = WorkspaceView(server, DESCRIPTION, samples=50, loader=lambda: fake_workspace([]))
+    view.start()
+    assert view.ready.wait(10.0), view.note
+    assert len(raced) == 2 and set(view.meshes) == {True, False}
+    assert "cm³" in view.note
