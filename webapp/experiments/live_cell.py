@@ -250,8 +250,9 @@ class LiveCell:
         for _attempt in range(3):  # a latched fault meanwhile vents the arm: re-arm, again
             if control.latched:
                 await self.rearm()
-            control.controller.set_prismatic(False, 0.0)
-            control.set_target(home)
+            with control.lock:  # the step reads the joint's mode and lock position together
+                control.controller.set_prismatic(False, 0.0)
+                control.set_target(home)
             self.runtime.event("mode", "prismatic joint locked at 0.0 cm (experiment)")
             await asyncio.sleep(settle_s)
             if not control.latched:
