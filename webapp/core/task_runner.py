@@ -207,11 +207,13 @@ class TaskRunner:
         _ResumedError) instead of failing."""
         control = self.runtime.control
         assert control is not None
-        if not control.latched or control.estop or self._current is None:
-            self._check_running()
-            return
+        # One step's latches and mode, not two steps' (a step latches, then sets the mode).
+        with control.lock:
+            if not control.latched or control.estop or self._current is None:
+                self._check_running()
+                return
+            reason = "; ".join(control.latched)
         task = self._current[0]
-        reason = "; ".join(control.latched)
         before, task.progress = task.progress, f"paused: {reason} (POST /api/reset resumes)"
         self.runtime.event("task", f"task {task.id} paused: {reason}", id=task.id)
         t0 = time.monotonic()
