@@ -145,13 +145,18 @@ def _loop_counters(port: int) -> tuple[int, int]:
     return int(loop["steps"]), int(loop["misses"])
 
 
-def get_json(port: int, path: str) -> Any:
-    """The JSON document of one GET that must answer 200 (else a RuntimeError with the
-    status and the server's answer, which names what went wrong)."""
+def get_ok(port: int, path: str) -> bytes:
+    """The body of one GET that must answer 200 (else a RuntimeError with the status and
+    the server's answer, which names what went wrong)."""
     status, body = _request(port, path)
     if status != 200:
         raise RuntimeError(f"GET {path} answered {status}: {body.decode(errors='replace')}")
-    return json.loads(body)
+    return body
+
+
+def get_json(port: int, path: str) -> Any:
+    """The JSON document of one GET that must answer 200 (`get_ok`)."""
+    return json.loads(get_ok(port, path))
 
 
 def _request(port: int, path: str) -> tuple[int, bytes]:
@@ -342,7 +347,7 @@ def bench_api_state(
     loop_hz = rate_hz if rate_hz is not None else ServeSettings.rate_hz  # serve's default
     with served("benchapi", rate_hz, realtime) as (_pid, api_port, viser_port, startup):
         result = asyncio.run(_phases(api_port, viser_port, seconds, loop_hz, realtime))
-        document = _request(api_port, "/api/state")[1]
+        document = get_ok(api_port, "/api/state")
         scheduling = json.loads(document)["loop"]["scheduling"]
     bare = _bare_load(document, seconds)
     load = result["load"]

@@ -4,6 +4,7 @@ latency over a window, and the counters (steps, misses, errors, holds) the API a
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -67,11 +68,8 @@ class LoopStats:
         if last < 1:
             raise ValueError(f"last must be at least 1 step, got {last}")
         last = min(last, self.window)  # any int may come from a query string
-        # The newest samples, each window read in one C call, which the loop's thread cannot
-        # enter with an append (the GIL). An iterator made in one call and read in the next
-        # would raise "deque mutated during iteration" when the loop appends in between.
-        compute = deque(self.compute_us, maxlen=last)
-        lateness = deque(self.lateness_us, maxlen=last)
+        compute = _newest(self.compute_us, last)
+        lateness = _newest(self.lateness_us, last)
         return {
             "steps_run": len(compute),
             "compute_us": _percentiles(compute),
@@ -91,6 +89,26 @@ class LoopStats:
             "lateness_us": _percentiles(self.lateness_us),
             "mocap_to_command_us": _percentiles(self.latency_us),
         }
+
+
+def _newest(window: deque[float], last: int) -> list[float]:
+    """The newest `last` samples of a window the loop's thread appends to meanwhile.
+
+    Read from the end, they cost what they hold (~1 µs for 200 of 20 000). But the reversed
+    iterator is made in one call and read in the next, and an append in between (the GIL
+    passes to the loop's thread) makes the read raise. Then read again; after a few such
+    misses, read the whole window in one C call, which no append can enter (~0.15 ms with
+    the GIL held, for 20 000)."""
+    for _attempt in range(NEWEST_ATTEMPTS):
+        try:
+            return list(itertools.islice(reversed(window), last))
+        except RuntimeError:  # deque mutated during iteration
+            continue
+    return list(reversed(deque(window, maxlen=last)))  # a copy of its own: newest first too
+
+
+NEWEST_ATTEMPTS = 3
+"""Cheap reads of a window's end before one whole read (`_newest`)."""
 
 
 def _percentiles(values: Iterable[float]) -> dict[str, float | None]:

@@ -32,13 +32,14 @@ def is_viser_event_race(exc: BaseException) -> bool:
     )
 
 
-def through_viser_race(write: Callable[[], T], attempts: int = RACE_ATTEMPTS) -> T:
+def through_viser_race(write: Callable[[], T]) -> T:
     """`write()`'s result, written again when viser's race cut it short (a write to viser
-    replaces what it wrote before: the same node or property, the same value)."""
-    for attempt in range(1, attempts + 1):
+    replaces what it wrote before: the same node or property, the same value), at most
+    `RACE_ATTEMPTS` times in all."""
+    for _attempt in range(RACE_ATTEMPTS - 1):
         try:
             return write()
         except RuntimeError as exc:
-            if attempt == attempts or not is_viser_event_race(exc):
+            if not is_viser_event_race(exc):
                 raise
-    raise AssertionError("unreachable")  # the loop returns or raises
+    return write()  # the last attempt: its race is passed on

@@ -100,33 +100,42 @@ class WorkspaceView:
             log.exception("workspace surfaces failed")
             self.note = f"workspace surfaces failed: {exc}"
             return
-        with self._lock:
-            if self._stopped.is_set():
-                return
-            for prismatic, mesh in surfaces.items():
-                self.meshes[prismatic] = through_viser_race(
-                    functools.partial(
-                        self.server.scene.add_mesh_simple,
-                        f"/workspace/{'with' if prismatic else 'without'}_prismatic",
-                        np.asarray(mesh.vertices, dtype=np.float32),
-                        np.asarray(mesh.faces, dtype=np.uint32),
-                        color=COLOURS[prismatic],
-                        opacity=OPACITY[prismatic],
-                        side="double",
-                        flat_shading=False,
-                        cast_shadow=False,
-                        receive_shadow=False,
-                        visible=False,
-                    )
-                )
-            self.seconds = time.perf_counter() - t0
-            self.note = (
-                f"workspace: {_volume_cm3(surfaces[True])} with, "
-                f"{_volume_cm3(surfaces[False])} without the prismatic joint "
-                f"({self.samples} samples, {self.voxel_m * 1e3:.0f} mm voxels)"
-            )
-            self._apply()
+        try:
+            with self._lock:
+                if self._stopped.is_set():
+                    return
+                self._draw(surfaces, t0)
+        except Exception as exc:  # viser refused a write: say so, not "computing…" forever
+            log.exception("workspace surfaces could not be drawn")
+            self.note = f"workspace surfaces could not be drawn: {exc}"
+            return
         self.ready.set()
+
+    def _draw(self, surfaces: dict[bool, Any], t0: float) -> None:
+        """Add both surfaces to the scene, hidden, and show the chosen ones (under the lock)."""
+        for prismatic, mesh in surfaces.items():
+            self.meshes[prismatic] = through_viser_race(
+                functools.partial(
+                    self.server.scene.add_mesh_simple,
+                    f"/workspace/{'with' if prismatic else 'without'}_prismatic",
+                    np.asarray(mesh.vertices, dtype=np.float32),
+                    np.asarray(mesh.faces, dtype=np.uint32),
+                    color=COLOURS[prismatic],
+                    opacity=OPACITY[prismatic],
+                    side="double",
+                    flat_shading=False,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                    visible=False,
+                )
+            )
+        self.seconds = time.perf_counter() - t0
+        self.note = (
+            f"workspace: {_volume_cm3(surfaces[True])} with, "
+            f"{_volume_cm3(surfaces[False])} without the prismatic joint "
+            f"({self.samples} samples, {self.voxel_m * 1e3:.0f} mm voxels)"
+        )
+        self._apply()
 
     def show(self, choice: str) -> None:
         """Make the chosen surfaces visible (one of CHOICES)."""

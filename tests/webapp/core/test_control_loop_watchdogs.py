@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 import threading
 from collections import deque
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -34,7 +35,7 @@ from webapp.core.control_loop import (
     next_tick_after,
 )
 from webapp.core.fault_episodes import EPISODE_GAP_S
-from webapp.core.loop_stats import LoopStats
+from webapp.core.loop_stats import LoopStats, _newest
 from webapp.core.runtime import VALVES_LOST, Runtime, ServeSettings
 
 KEYS = Keys()
@@ -391,6 +392,19 @@ def test_loop_stats_timing_reads_while_the_loop_appends() -> None:
         appender.join()
         sys.setswitchinterval(previous)
     assert stats.timing(500)["compute_us"]["p50"] == 1.0
+
+
+def test_a_window_read_raced_every_time_is_read_whole() -> None:
+    """When every read of a window's end meets an append (`reversed` raising as the loop's
+    append makes it), `_newest` reads the whole window in one call: the same samples."""
+
+    class AlwaysRaced(deque[float]):
+        def __reversed__(self) -> Iterator[float]:
+            raise RuntimeError("deque mutated during iteration")
+
+    window = AlwaysRaced([1.0, 2.0, 3.0, 4.0], maxlen=10)
+    assert _newest(window, 2) == [4.0, 3.0]
+    assert _newest(deque([1.0, 2.0, 3.0, 4.0]), 2) == [4.0, 3.0]
 
 
 def test_messages_stamped_after_the_step_began_are_age_zero(stepper: Stepper) -> None:

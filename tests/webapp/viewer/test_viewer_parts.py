@@ -386,3 +386,36 @@ def test_workspace_surfaces_are_added_through_viser_s_race(
     assert view.ready.wait(10.0), view.note
     assert len(raced) == 2 and set(view.meshes) == {True, False}
     assert "cm³" in view.note
+
+    # A toggle (from the panel's callback thread) whose first visibility write races.
+    visible = viser.SceneNodeHandle.visible
+    assert visible.fset is not None
+    writes: list[bool] = []
+
+    def set_racing_once(handle: viser.SceneNodeHandle, value: bool) -> None:
+        visible.fset(handle, value)
+        writes.append(value)
+        if len(writes) == 1:
+            viser_buffer.push(Racing(race()))
+
+    monkeypatch.setattr(viser.SceneNodeHandle, "visible", property(visible.fget, set_racing_once))
+    view.show(BOTH)
+    assert writes == [True, True, True]  # the raced one again, then the other surface
+    assert view.meshes[True].visible and view.meshes[False].visible
+
+
+def test_a_surface_viser_refuses_leaves_a_note(
+    server: viser.ViserServer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Any other error while drawing the surfaces is said in the note, not "computing…"."""
+
+    def refuse(*args: Any, **kwargs: Any) -> None:
+        raise ValueError("bad vertices")
+
+    monkeypatch.setattr(server.scene, "add_mesh_simple", refuse)
+    view = WorkspaceView(server, DESCRIPTION, samples=50, loader=lambda: fake_workspace([]))
+    view.start()
+    assert view._thread is not None
+    view._thread.join(10.0)
+    assert view.note == "workspace surfaces could not be drawn: bad vertices"
+    assert not view.ready.is_set()
