@@ -94,10 +94,10 @@ class LoopStats:
 def _newest(window: deque[float], last: int) -> list[float]:
     """The newest `last` samples of a window the loop's thread appends to meanwhile.
 
-    Read from the end, they cost what they hold (~1 µs for 200 of 20 000). But the reversed
+    Read from the end, they cost what they hold (~2 µs for 200 of 20 000). But the reversed
     iterator is made in one call and read in the next, and an append in between (the GIL
     passes to the loop's thread) makes the read raise. Then read again; after a few such
-    misses, read the whole window in one C call, which no append can enter (~0.15 ms with
+    misses, read the whole window in one C call, which no append can enter (0.1–0.15 ms with
     the GIL held, for 20 000)."""
     for _attempt in range(NEWEST_ATTEMPTS):
         try:
