@@ -94,14 +94,21 @@ def serve_emulator() -> None:
     asyncio.run(main())
 
 
+CYCLE_TIMEOUT_S = 1.0
+"""How long both clients wait for an answer while cycles are timed [s]: a slow cycle on a
+starved machine is a sample, not the end of the bench (the bridge's own 50 ms stays for the
+sustained run, where a late answer is what it counts)."""
+
+
 async def _cycles(settings: FestoSettings, description: RobotDescription, cycles: int) -> dict:
+    settings = dataclasses.replace(settings, timeout_s=CYCLE_TIMEOUT_S)
     limit = limits_mbar(description.pressure_limits_pa)
     rng = np.random.default_rng(0)
     commands = [[float(p) for p in rng.uniform(0, 7e4, description.n_channels)] for _ in range(64)]
     ours = FestoCycle(settings)
     await ours.connect()
     bare = AsyncModbusTcpClient(
-        settings.host, port=settings.port, timeout=settings.timeout_s * 20, retries=0
+        settings.host, port=settings.port, timeout=settings.timeout_s, retries=0
     )
     if not await bare.connect():
         raise RuntimeError(f"bare client cannot connect to {settings.host}:{settings.port}")
