@@ -208,11 +208,12 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
     endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
 ) -> None:
     """At 200 Hz for 2 s: the loop sends valves/cmd with seq +1 each and the observer gets
-    them in order, all but 1 % at most (the command publisher drops rather than blocks the
-    loop when Zenoh's queue is full: CongestionControl.DROP, seen once in a stall of a loaded
-    CI machine); steps = rate × time (±10 %), compute time p50 > 0; the loop is 'safe'
-    (vented) before frames, then 'holding'. Frames and valve states reach the loop at its
-    ticks (`Link.poll`): they do not wake its thread."""
+    them in order, all but 1 % at most of those 2 s (the command publisher drops rather than
+    blocks the loop when Zenoh's queue is full: CongestionControl.DROP, seen in stalls of a
+    loaded machine while the bridge process started, before the 2 s: 18 beside two CPU
+    hogs, printed, not asserted); steps = rate × time (±10 %), compute time p50 > 0; the
+    loop is 'safe' (vented) before frames, then 'holding'. Frames and valve states reach the
+    loop at its ticks (`Link.poll`): they do not wake its thread."""
 
     async def main() -> None:
         async with running_loop(endpoint, description) as h:
@@ -237,19 +238,22 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
         window = received[n0:]
         seqs = [c.seq for c, _ in received]
         gaps = [b - a for a, b in itertools.pairwise(seqs)]
+        # the 2 s, from the last command before them
+        window_seqs = seqs[max(0, n0 - 1) :]
+        window_lost = sum(b - a - 1 for a, b in itertools.pairwise(window_seqs))
         print(
             f"\nloop {rate:.1f} Hz ({steps1 - steps0} steps in {t1 - t0:.2f} s), observer "
             f"{len(window)} commands; misses {summary['misses']} of {summary['steps']}; "
             f"compute p50 {summary['compute_us']['p50']:.0f} µs p99 "
             f"{summary['compute_us']['p99']:.0f} µs; lateness p99 "
             f"{summary['lateness_us']['p99']:.0f} µs; mocap→command p50 "
-            f"{summary['mocap_to_command_us']['p50']:.0f} µs"
+            f"{summary['mocap_to_command_us']['p50']:.0f} µs; lost on the wire before the 2 s "
+            f"{sum(g - 1 for g in gaps) - window_lost}"
         )
         assert abs(rate / RATE_HZ - 1.0) <= 0.10
         assert sent_seqs == list(range(sent_seqs[0], sent_seqs[0] + len(sent_seqs)))
         assert min(gaps) == 1, f"out of order or repeated: {sorted(set(gaps))}"
-        lost = sum(g - 1 for g in gaps)
-        assert lost <= max(2, 0.01 * len(received)), f"{lost} commands lost on the wire"
+        assert window_lost <= max(2, 0.01 * len(window)), f"{window_lost} lost on the wire in 2 s"
         # Every executed step published one command; skipped ticks count as misses instead.
         assert len(window) >= (steps1 - steps0) - summary["misses"] - 2
         assert summary["compute_us"]["p50"] > 0
