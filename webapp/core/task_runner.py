@@ -179,9 +179,10 @@ class TaskRunner:
 
     def _hold(self) -> None:
         control = self.runtime.control
-        # Read once: the loop's thread resets the estimate to None after a long mocap gap.
-        estimate = control.estimator.estimate if control is not None else None
-        if control is not None and estimate is not None:
+        if control is None:
+            return
+        estimate = control.estimator.estimate  # once: the loop resets it to None after a gap
+        if estimate is not None:
             control.set_target(estimate.p_world_tip)
 
     async def _execute(self, task: Task) -> None:
