@@ -346,6 +346,16 @@ class Runtime:
             out.append(SceneObjectInfo(name, obj.kind, pos, [float(v) for v in obj.size_m]))
         return out
 
+    def tracked_position_m(self, name: str) -> Array | None:
+        """`name`'s position in the newest mocap frame [m]; None unless it is there and valid
+        (an untracked or occluded object: the catalog's position says nothing of it now)."""
+        latest = self.link.latest_mocap if self.link else None
+        if latest is not None:
+            for body in latest[0].bodies:
+                if body.name == name and body.valid:
+                    return np.array(body.position_m, dtype=float)
+        return None
+
     # --- commands (loop thread) ------------------------------------------------------------
     def _require_control(self) -> ControlLoop:
         if self.control is None:

@@ -2,6 +2,12 @@
 
 Tasks: the paper's trajectories (helix, circle, line) and pick-and-place (approach above,
 descend with the prismatic joint, close the gripper, lift, carry, place, release, retreat).
+A pick-and-place watches its object in the mocap. It fails when the mocap sees no object
+at the pick point (before the arm moves), when the object did not rise with the gripper,
+when it fell while carried, or when it lies farther than `PLACE_TOLERANCE_M` from the place
+point after the release. A check the mocap cannot make (the object untracked or out of
+view) is skipped, and its figure in the task's result is None.
+
 Every waypoint is checked for reachability before the arm moves toward it; an unreachable
 one fails the task with the planner's reason. Cancelling holds the arm where it is. An
 e-stop, or the safe state without a latched fault, fails the task with that reason.
@@ -30,13 +36,22 @@ from numpy.typing import NDArray
 
 from control.trajectories import PAPER_SHAPES, PointToPoint, Trajectory
 from webapp.core.recording import as_client
-from webapp.core.runtime import Runtime
+from webapp.core.runtime import Runtime, SceneObjectInfo
 from webapp.core.task_store import RESTART_REASON, TaskStore
 
 Array = NDArray[np.float64]
 APPROACH_M = 0.04
 """Height above the grasp and place points from which the arm descends [m]."""
 DEFAULT_OBJECT_HEIGHT_M = 0.03
+PICK_RADIUS_M = 0.03
+"""The object picked is the scene object whose bottom centre is this close to the pick
+point, horizontally [m]."""
+HELD_RISE_FRACTION = 0.5
+"""A held object rises with the gripper by at least this fraction of `APPROACH_M`."""
+PLACE_TOLERANCE_M = 0.02
+"""A placed object lies this close to the place point, horizontally [m]."""
+SEEN_WAIT_S = 0.5
+"""A check waits this long for the object to be seen in the mocap [s]."""
 PAUSE_TIMEOUT_S = 300.0
 """A task paused by a latched fault fails when nobody re-arms within this time [s]."""
 
@@ -306,16 +321,41 @@ class TaskRunner:
             "max_tip_error_m": float(np.max(errors)) if errors else math.nan,
         }
 
-    def _object_height(self, near_m: Array) -> float:
-        for obj in self.runtime.scene_objects():
-            if obj.kind == "object" and math.dist(obj.position_m[:2], near_m[:2]) < 0.03:
-                return obj.size_m[2]
-        return DEFAULT_OBJECT_HEIGHT_M
+    def _object_at(self, pick_m: Array) -> SceneObjectInfo | None:
+        """The pickable object nearest the pick point, within `PICK_RADIUS_M`; None when there
+        is none, or TaskFailedError when the mocap sees the nearest one farther away."""
+        objects = [obj for obj in self.runtime.scene_objects() if obj.kind == "object"]
+        if not objects:
+            return None
+        nearest = min(objects, key=lambda obj: math.dist(obj.position_m[:2], pick_m[:2]))
+        distance = math.dist(nearest.position_m[:2], pick_m[:2])
+        if distance < PICK_RADIUS_M:
+            return nearest
+        if (seen := self.runtime.tracked_position_m(nearest.name)) is not None:
+            raise TaskFailedError(
+                f"no object at the pick point: the nearest, {nearest.name!r}, is seen "
+                f"{distance * 100:.1f} cm from it, at {np.round(seen, 3).tolist()} m"
+            )
+        return None
+
+    async def _seen_m(self, name: str | None) -> Array | None:
+        """The object's position in the mocap [m], waiting up to `SEEN_WAIT_S` for it to be
+        seen; None for no object or one the mocap does not see."""
+        if name is None:
+            return None
+        t0 = time.monotonic()
+        while (seen := self.runtime.tracked_position_m(name)) is None:
+            if time.monotonic() - t0 >= SEEN_WAIT_S:
+                return None
+            await asyncio.sleep(0.02)
+        return seen
 
     async def _pick_place(self, task: Task) -> None:
         pick = np.asarray(task.spec["pick_m"], dtype=float)
         place = np.asarray(task.spec["place_m"], dtype=float)
-        height = self._object_height(pick)
+        obj = self._object_at(pick)
+        name = obj.name if obj is not None else None
+        height = obj.size_m[2] if obj is not None else DEFAULT_OBJECT_HEIGHT_M
         up = np.array([0.0, 0.0, APPROACH_M])
         grasp = pick + np.array([0.0, 0.0, height])
         release = place + np.array([0.0, 0.0, height + 0.005])
@@ -326,16 +366,41 @@ class TaskRunner:
             (release + up, "place approach"),
         ):
             await self._require_reachable(point, what)
+        task.result = {"object": name, "rise_m": None, "carried_m": None, "place_error_m": None}
+        held_rise = HELD_RISE_FRACTION * APPROACH_M
         self.runtime.set_gripper(False)
         await self._move(task, grasp + up, "approaching above the object")
         await self._move(task, grasp, "descending to the object")
+        before = await self._seen_m(name)
         self.runtime.set_gripper(True)
         task.progress = "closing the gripper"
         await self._wait(0.5)
         await self._move(task, grasp + up, "lifting")
+        if before is not None and (lifted := await self._seen_m(name)) is not None:
+            rise = task.result["rise_m"] = float(lifted[2] - before[2])
+            if rise < held_rise:
+                raise TaskFailedError(
+                    f"the gripper did not hold the {name}: it rose {rise * 100:.1f} cm "
+                    f"of the {APPROACH_M * 100:.0f} cm lift"
+                )
         await self._move(task, release + up, "carrying")
+        if before is not None and (carried := await self._seen_m(name)) is not None:
+            above = task.result["carried_m"] = float(carried[2] - place[2])
+            if above < held_rise:
+                raise TaskFailedError(
+                    f"the {name} fell while carried: it is seen at "
+                    f"{np.round(carried, 3).tolist()} m, {above * 100:.1f} cm above the place point"
+                )
         await self._move(task, release, "descending to the place point")
         self.runtime.set_gripper(False)
         task.progress = "releasing"
         await self._wait(0.4)
         await self._move(task, release + up, "retreating")
+        if (placed := await self._seen_m(name)) is not None:
+            error = task.result["place_error_m"] = math.dist(placed[:2], place[:2])
+            if error > PLACE_TOLERANCE_M:
+                raise TaskFailedError(
+                    f"the {name} lies {error * 100:.1f} cm from the place point "
+                    f"(tolerance {PLACE_TOLERANCE_M * 100:.0f} cm), seen at "
+                    f"{np.round(placed, 3).tolist()} m"
+                )

@@ -9,7 +9,7 @@ process (`webapp.experiments.live_cell.LiveCell`), linked over Zenoh on loopback
 `sopra serve` and `sopra bridge sim`, with a pipe that reads the plant's true object pose.
 Success is judged from that pose, not from the task's status: the object must rest inside
 the target roll (`Scene.inside`) or within `PLACE_TOLERANCE_M` of the place point on the
-table.
+table (the tolerance the task checks against the mocap).
 
 Like the paper ("object location was hardcoded"), the task is given the nominal pick point;
 each run moves the object's true start position by up to `JITTER_M` (seeded, uniform in a
@@ -36,14 +36,13 @@ from numpy.typing import NDArray
 from control.description import RobotDescription
 from hw.scene import Scene, default_scene
 from hw.sim.config import PlantConfig
+from webapp.core.task_runner import PLACE_TOLERANCE_M
 from webapp.experiments.live_cell import OBJECT, LiveCell
 from webapp.experiments.plant_summary import plant_lines
 
 Array = NDArray[np.float64]
 Progress = Callable[[str], None]
 
-PLACE_TOLERANCE_M = 0.02
-"""Largest distance of the object's bottom centre from the place point on the table [m]."""
 JITTER_M = 0.004
 """Largest offset of the object's true start from its nominal position [m]."""
 RUN_TIMEOUT_S = 90.0
@@ -151,6 +150,7 @@ async def run_pick_task(
         "reason": reason,
         "task_status": done.status.value,
         "task_error": done.error,
+        "task_result": done.result,
         "latched_fault": fault,
         "object_start_m": [float(start_xy_m[0]), float(start_xy_m[1]), z],
         "object_final_m": snap.object_m.tolist(),

@@ -5,6 +5,7 @@ time. Success is judged from the object's pose in the plant, never from the task
 from __future__ import annotations
 
 import asyncio
+import re
 import threading
 from collections.abc import Coroutine, Iterator
 from concurrent.futures import Future
@@ -15,6 +16,7 @@ import pytest
 
 from control.description import load_description
 from webapp.cli import main
+from webapp.core.task_runner import APPROACH_M
 from webapp.experiments.live_cell import LiveCell
 from webapp.experiments.tasks import (
     JITTER_M,
@@ -113,6 +115,11 @@ def test_pick_in_reach_succeeds_judged_from_the_plant(live: CellThread) -> None:
     assert r["success"], r
     assert r["task_status"] == "succeeded"
     final = live.run(live.cell.snapshot()).object_m
+    checked = r["task_result"]
+    assert checked["object"] == "object"
+    assert checked["rise_m"] > 0.5 * APPROACH_M
+    assert checked["carried_m"] > 0.5 * APPROACH_M
+    assert checked["place_error_m"] <= PLACE_TOLERANCE_M
     assert np.linalg.norm(final[:2] - np.array(task.place_xy_m)) <= PLACE_TOLERANCE_M
     assert final[2] == pytest.approx(live.cell.scene.table_z_m)
     assert live.cell.scene.held is None
@@ -143,17 +150,38 @@ def test_pick_out_of_reach_fails_honestly(live: CellThread) -> None:
     np.testing.assert_allclose(live.run(live.cell.snapshot()).object_m[:2], far)
 
 
-@pytest.mark.timeout(150)
-def test_task_status_is_not_trusted(live: CellThread) -> None:
-    """Object 5 cm off the hardcoded pick point: the task runs through and reports success,
-    but the plant's object never moved, so the run counts as a failure with that reason."""
+@pytest.mark.timeout(60)
+def test_no_object_at_the_pick_point_fails_before_the_arm_moves(live: CellThread) -> None:
+    """Object 5 cm off the hardcoded pick point: the task fails at once, saying where the
+    mocap sees the object, and the object stays where it is."""
     assert live.cell is not None
     task = paper_tasks()["pick_place_table"]
     off = np.array(task.start_xy_m) + np.array([0.0, 0.05])
     r = run_clean(live, task, off)
-    assert r["task_status"] == "succeeded", r
+    assert r["task_status"] == "failed", r
     assert not r["success"]
-    assert r["reason"].startswith("task reported succeeded, but the object rests")
+    said = re.fullmatch(
+        r"no object at the pick point: the nearest, 'object', is seen ([0-9.]+) cm from it, "
+        r"at \[.*\] m",
+        r["task_error"],
+    )
+    assert said is not None, r
+    assert float(said[1]) == pytest.approx(5.0, abs=0.2)  # 0.5 mm of mocap noise
+    np.testing.assert_allclose(live.run(live.cell.snapshot()).object_m[:2], off)
+
+
+@pytest.mark.timeout(150)
+def test_a_grasp_that_misses_fails_the_task(live: CellThread) -> None:
+    """Object 2.2 cm off the pick point (near enough to be the one meant, too far for the
+    gripper's 1.5 cm): the object does not rise with the lift, and the task fails saying so
+    instead of carrying nothing to the place point."""
+    assert live.cell is not None
+    task = paper_tasks()["pick_place_table"]
+    off = np.array(task.start_xy_m) + np.array([0.022, 0.0])
+    r = run_clean(live, task, off)
+    assert r["task_status"] == "failed", r
+    assert not r["success"]
+    assert r["task_error"].startswith("the gripper did not hold the object: it rose "), r
     np.testing.assert_allclose(live.run(live.cell.snapshot()).object_m[:2], off)
 
 
