@@ -350,6 +350,20 @@ class TaskRunner:
             await asyncio.sleep(0.02)
         return seen
 
+    async def _check_held(
+        self, task: Task, name: str | None, base_z_m: float, key: str, failure: str, base: str
+    ) -> None:
+        """The object seen at least `HELD_RISE_FRACTION` of the lift above `base_z_m`, as a held
+        one is; its height above it is the result's `key`. Else TaskFailedError(`failure`)."""
+        if (seen := await self._seen_m(name)) is None:
+            return
+        height = task.result[key] = float(seen[2] - base_z_m)
+        if height < HELD_RISE_FRACTION * APPROACH_M:
+            raise TaskFailedError(
+                f"{failure}: it is seen {height * 100:.1f} cm above {base}, "
+                f"at {np.round(seen, 3).tolist()} m"
+            )
+
     async def _pick_place(self, task: Task) -> None:
         pick = np.asarray(task.spec["pick_m"], dtype=float)
         place = np.asarray(task.spec["place_m"], dtype=float)
@@ -367,7 +381,6 @@ class TaskRunner:
         ):
             await self._require_reachable(point, what)
         task.result = {"object": name, "rise_m": None, "carried_m": None, "place_error_m": None}
-        held_rise = HELD_RISE_FRACTION * APPROACH_M
         self.runtime.set_gripper(False)
         await self._move(task, grasp + up, "approaching above the object")
         await self._move(task, grasp, "descending to the object")
@@ -376,21 +389,13 @@ class TaskRunner:
         task.progress = "closing the gripper"
         await self._wait(0.5)
         await self._move(task, grasp + up, "lifting")
-        if before is not None and (lifted := await self._seen_m(name)) is not None:
-            rise = task.result["rise_m"] = float(lifted[2] - before[2])
-            if rise < held_rise:
-                raise TaskFailedError(
-                    f"the gripper did not hold the {name}: it rose {rise * 100:.1f} cm "
-                    f"of the {APPROACH_M * 100:.0f} cm lift"
-                )
+        if before is not None:
+            lifted = f"the gripper did not hold the {name}"
+            await self._check_held(task, name, before[2], "rise_m", lifted, "where it lay")
         await self._move(task, release + up, "carrying")
-        if before is not None and (carried := await self._seen_m(name)) is not None:
-            above = task.result["carried_m"] = float(carried[2] - place[2])
-            if above < held_rise:
-                raise TaskFailedError(
-                    f"the {name} fell while carried: it is seen at "
-                    f"{np.round(carried, 3).tolist()} m, {above * 100:.1f} cm above the place point"
-                )
+        if before is not None:
+            fell = f"the {name} fell while carried"
+            await self._check_held(task, name, place[2], "carried_m", fell, "the place point")
         await self._move(task, release, "descending to the place point")
         self.runtime.set_gripper(False)
         task.progress = "releasing"

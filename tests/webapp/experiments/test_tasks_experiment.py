@@ -181,7 +181,7 @@ def test_a_grasp_that_misses_fails_the_task(live: CellThread) -> None:
     r = run_clean(live, task, off)
     assert r["task_status"] == "failed", r
     assert not r["success"]
-    assert r["task_error"].startswith("the gripper did not hold the object: it rose "), r
+    assert r["task_error"].startswith("the gripper did not hold the object: it is seen "), r
     np.testing.assert_allclose(live.run(live.cell.snapshot()).object_m[:2], off)
 
 
