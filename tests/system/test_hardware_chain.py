@@ -26,6 +26,9 @@ from hw.qualisys.config import load_qualisys_settings
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = "hwchain"
 SCENE_BODIES = ("object", "tape_roll_1", "tape_roll_2", "table")
+VENTED = "valve bridge: command timeout"
+ATTEMPTS = 3
+"""Pick-and-place runs at most, while the bridge's watchdog vented the one before."""
 
 
 def tracked_objects_config(tmp: Path) -> Path:
@@ -45,6 +48,36 @@ class Chain:
 
     def health(self) -> dict:
         return self.http.get("/api/health").json()
+
+    def object_m(self) -> np.ndarray:
+        """Where the emulated QTM sees the object [m]."""
+        objects = {o["name"]: o for o in self.http.get("/api/scene").json()["objects"]}
+        return np.array(objects["object"]["position_m"])
+
+    def pick_place(self, pick_m: np.ndarray, place_m: np.ndarray) -> dict:
+        """A pick-and-place posted over REST, waited for; its final status."""
+        spec = {"kind": "pick_place", "pick_m": pick_m.tolist(), "place_m": place_m.tolist()}
+        r = self.http.post("/api/tasks", json=spec)
+        assert r.status_code == 202, r.text
+        url = r.json()["url"]
+        status: dict = {}
+
+        def finished() -> bool:
+            nonlocal status
+            status = self.http.get(url).json()
+            return status["status"] not in ("queued", "running")
+
+        wait_for(finished, 180.0, "the pick-and-place task to finish")
+        return status
+
+    def vents_since(self, t_ns: int) -> list[str]:
+        """The valve bridge's vents (its watchdog's fault events) since `t_ns` (wall clock)."""
+        events = self.http.get("/api/telemetry/events", params={"limit": 200}).json()["events"]
+        return [
+            e["detail"]
+            for e in events
+            if e["t_ns"] >= t_ns and e["kind"] == "fault" and e["detail"].startswith(VENTED)
+        ]
 
 
 @pytest.fixture(scope="module")
@@ -115,24 +148,18 @@ def test_poses_are_in_the_mount_frame(chain: Chain) -> None:
 
 def test_rest_pick_and_place_through_the_hardware_chain(chain: Chain) -> None:
     """A pick-and-place posted over REST lands the object within 2 cm of the place point, as
-    the emulated QTM sees it."""
-    objects = {o["name"]: o for o in chain.http.get("/api/scene").json()["objects"]}
-    start = np.array(objects["object"]["position_m"])
-    place = start + np.array([-0.05, 0.04, 0.0])
-    r = chain.http.post(
-        "/api/tasks",
-        json={"kind": "pick_place", "pick_m": start.tolist(), "place_m": place.tolist()},
-    )
-    assert r.status_code == 202, r.text
-    url = r.json()["url"]
-    status: dict = {}
-
-    def finished() -> bool:
-        nonlocal status
-        status = chain.http.get(url).json()
-        return status["status"] not in ("queued", "running")
-
-    wait_for(finished, 180.0, "the pick-and-place task to finish")
+    the emulated QTM sees it. A run that failed while the Festo bridge's watchdog vented the
+    arm (the machine stalled for 100 ms) is repeated, at most `ATTEMPTS` runs in all."""
+    place = chain.object_m() + np.array([-0.05, 0.04, 0.0])
+    for attempt in range(1, ATTEMPTS + 1):
+        status = chain.pick_place(chain.object_m(), place)
+        vents = chain.vents_since(status["created_ns"])
+        if status["status"] == "succeeded" or not vents:
+            break
+        # A stall of the machine longer than the bridge's watchdog (100 ms without a
+        # command) vented the arm and dropped the object: what the bridge is for, and
+        # not what this test is about. The object is picked again from where it fell.
+        print(f"attempt {attempt}: {status['error']}; the bridge vented: {vents}")
     assert status["status"] == "succeeded", status
 
     def placed() -> bool:

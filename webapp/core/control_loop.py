@@ -291,6 +291,14 @@ class ControlLoop:
         present = (("valve", link.valves_alive), ("mocap", link.mocap_alive))
         return [f"{name} bridge not connected" for name, alive in present if not alive]
 
+    def valve_bridge_fault(self) -> list[str]:
+        """The fault the connected valve bridge reports in its newest state (its watchdog
+        vented, its terminal not answering), as a fault text; none while it reports none."""
+        measured = self.link.latest_valve_state
+        if measured is None or measured[0].fault is None or not self.link.valves_alive:
+            return []
+        return [f"valve bridge: {measured[0].fault}"]
+
     def step(self, now_ns: int) -> None:
         """One control period."""
         fresh = self._take_frame(now_ns)
@@ -336,6 +344,7 @@ class ControlLoop:
                 faults.append("target unreachable: holding")
         self._holding = bool(faults) and faults[0].endswith("holding pressures")
         faults += self.missing_bridges()
+        faults += self.valve_bridge_fault()
         self._send(pressure)
         if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)

@@ -536,3 +536,32 @@ def test_a_flickering_hold_is_one_episode_with_two_events(stepper: Stepper) -> N
     assert not raised and text.startswith(events[0][0]) and text.endswith(", 10 times)")
     length_s = float(text.split("(for ")[1].split(" s")[0])
     assert 0.3 < length_s < 0.4  # from the first hold to the end of the last
+
+
+def test_the_valve_bridge_s_own_fault_is_shown_as_one_episode(stepper: Stepper) -> None:
+    """A valve state whose `fault` says the bridge vented (its watchdog, a gap of commands):
+    `faults` names it while the bridge reports it, the arm goes on holding, and the episode
+    is one event raised and one cleared; a lost bridge's last report is not shown."""
+    events: list[tuple[str, bool]] = []
+    stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
+    stepper.tick(n=3)
+
+    def report(fault: str | None) -> None:
+        state = ValveState(seq=stepper.loop.seq, t_ns=0, pressure_pa=[0.0] * N, fault=fault)
+        stepper.link.latest_valve_state = (state, stepper.now_ns)
+
+    report("command timeout: vented")
+    stepper.tick(n=3)
+    assert stepper.loop.faults == ["valve bridge: command timeout: vented"]
+    assert stepper.loop.mode == "holding"
+    report(None)
+    stepper.tick(n=round(EPISODE_GAP_S / 0.005) + 1)
+    assert stepper.loop.faults == []
+    assert [(text.split(" (for ")[0], raised) for text, raised in events] == [
+        ("valve bridge: command timeout: vented", True),
+        ("valve bridge: command timeout: vented", False),
+    ]
+    report("command timeout: vented")
+    stepper.link.valves_alive = False
+    stepper.tick()
+    assert stepper.loop.faults == ["valve bridge not connected"]
