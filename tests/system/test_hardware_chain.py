@@ -12,6 +12,7 @@ import math
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -160,6 +161,8 @@ def test_rest_pick_and_place_through_the_hardware_chain(chain: Chain) -> None:
         # command) vented the arm and dropped the object: what the bridge is for, and
         # not what this test is about. The object is picked again from where it fell.
         print(f"attempt {attempt}: {status['error']}; the bridge vented: {vents}")
+        assert chain.http.put("/api/gripper", json={"closed": False}).status_code == 200
+        time.sleep(1.0)  # whatever it still held is let go and lies still before the next run
     assert status["status"] == "succeeded", status
 
     def placed() -> bool:

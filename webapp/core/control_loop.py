@@ -23,7 +23,7 @@ from control.estimator import Estimator
 from control.trajectories import Trajectory
 from hw.frames import frame_bodies
 from hw.link import Link, age_s
-from hw.messages import TelemetryState, ValveCommand, as_floats
+from hw.messages import TelemetryState, ValveCommand, ValveState, as_floats
 from webapp.core.fault_episodes import FaultTracker
 from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
@@ -118,6 +118,8 @@ class ControlLoop:
         self._period_s = DEFAULT_FRAME_PERIOD_S
         self._holding = False
         """The last step held the last pressures for want of fresh mocap."""
+        self._valve_fault_seen: str | None = None
+        """A fault in a valve state that arrived since the last step (`saw_valve_state`)."""
         self.latched: list[str] = []
         """Faults that keep the safe state until `clear_latched()` (POST /api/reset)."""
         self.fault_tracker = FaultTracker()
@@ -291,13 +293,22 @@ class ControlLoop:
         present = (("valve", link.valves_alive), ("mocap", link.mocap_alive))
         return [f"{name} bridge not connected" for name, alive in present if not alive]
 
+    def saw_valve_state(self, state: ValveState) -> None:
+        """Note a valve state as it arrives (on the loop's thread, from `Link.poll`): the
+        bridge clears its fault a tick later, so the newest state alone could hide it."""
+        if state.fault is not None:
+            self._valve_fault_seen = state.fault
+
     def valve_bridge_fault(self) -> list[str]:
-        """The fault the connected valve bridge reports in its newest state (its watchdog
-        vented, its terminal not answering), as a fault text; none while it reports none."""
+        """The fault the connected valve bridge reports (its watchdog vented, its terminal not
+        answering) in its newest state or one since the last step, as a fault text."""
         measured = self.link.latest_valve_state
-        if measured is None or measured[0].fault is None or not self.link.valves_alive:
+        seen, self._valve_fault_seen = self._valve_fault_seen, None
+        if not self.link.valves_alive:
             return []
-        return [f"valve bridge: {measured[0].fault}"]
+        fault = measured[0].fault if measured is not None else None
+        fault = fault if fault is not None else seen
+        return [] if fault is None else [f"valve bridge: {fault}"]
 
     def step(self, now_ns: int) -> None:
         """One control period."""

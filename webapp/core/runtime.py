@@ -35,7 +35,7 @@ from control.reach import Reach, solve_reach
 from hw.addresses import machine_id, reachable_hosts
 from hw.keys import DEFAULT_ROBOT, Keys, validate_robot_id
 from hw.link import Link
-from hw.messages import MocapFrame, TelemetryEvent, TelemetryState
+from hw.messages import MocapFrame, TelemetryEvent, TelemetryState, ValveState
 from hw.scene import default_scene
 from hw.session import DEFAULT_ENDPOINT, ZenohSettings
 from webapp.core.control_loop import ControlLoop, check_rate_hz
@@ -196,9 +196,7 @@ class Runtime:
                 on_mocap=lambda frame, t: self.recorder.record(
                     "mocap/frame", frame, monotonic_ns=t
                 ),
-                on_valve_state=lambda state, t: self.recorder.record(
-                    "valves/state", state, monotonic_ns=t
-                ),
+                on_valve_state=self._on_valve_state,
                 info=self.reach_info(),
             )
             # Zenoh's threads start with the first session: they inherit FIFO below the loop.
@@ -299,6 +297,13 @@ class Runtime:
         it answered); `Link.robots`, which never blocks."""
         link = self.link
         return link.robots() if link is not None and link.is_open else {}
+
+    def _on_valve_state(self, state: ValveState, arrival_ns: int) -> None:
+        """Each valve state as the link delivers it (on the loop's thread): recorded at its
+        arrival, and shown to the loop (a fault the bridge clears a tick later counts)."""
+        self.recorder.record("valves/state", state, monotonic_ns=arrival_ns)
+        if self.control is not None:
+            self.control.saw_valve_state(state)
 
     def event(self, kind: str, detail: str, **data: Any) -> None:
         """Record and publish a `telemetry/events` message (on the main loop's thread)."""

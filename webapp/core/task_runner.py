@@ -4,9 +4,9 @@ Tasks: the paper's trajectories (helix, circle, line) and pick-and-place (approa
 descend with the prismatic joint, close the gripper, lift, carry, place, release, retreat).
 A pick-and-place watches its object in the mocap. It fails when the mocap sees no object
 at the pick point (before the arm moves), when the object did not rise with the gripper,
-when it fell while carried, or when it lies farther than `PLACE_TOLERANCE_M` from the place
-point after the release. A check the mocap cannot make (the object untracked or out of
-view) is skipped, and its figure in the task's result is None.
+when it fell while carried, when the gripper did not let it go, or when it lies farther
+than `PLACE_TOLERANCE_M` from the place point after the release. An object the mocap does
+not see when the task starts is not watched, and the figures in the task's result are None.
 
 Every waypoint is checked for reachability before the arm moves toward it; an unreachable
 one fails the task with the planner's reason. Cancelling holds the arm where it is. An
@@ -43,11 +43,12 @@ Array = NDArray[np.float64]
 APPROACH_M = 0.04
 """Height above the grasp and place points from which the arm descends [m]."""
 DEFAULT_OBJECT_HEIGHT_M = 0.03
+"""Height of an object picked where the scene knows none [m]."""
 PICK_RADIUS_M = 0.03
 """The object picked is the scene object whose bottom centre is this close to the pick
 point, horizontally [m]."""
-HELD_RISE_FRACTION = 0.5
-"""A held object rises with the gripper by at least this fraction of `APPROACH_M`."""
+HELD_SAG_M = 0.02
+"""A held object is seen no more than this below where the gripper holds it [m]."""
 PLACE_TOLERANCE_M = 0.02
 """A placed object lies this close to the place point, horizontally [m]."""
 SEEN_WAIT_S = 0.5
@@ -351,17 +352,18 @@ class TaskRunner:
         return seen
 
     async def _check_held(
-        self, task: Task, name: str | None, base_z_m: float, key: str, failure: str, base: str
+        self, task: Task, name: str, lay_z_m: float, held_m: float, key: str, *, failure: str
     ) -> None:
-        """The object seen at least `HELD_RISE_FRACTION` of the lift above `base_z_m`, as a held
-        one is; its height above it is the result's `key`. Else TaskFailedError(`failure`)."""
+        """The object seen no more than `HELD_SAG_M` below where the gripper holds it, `held_m`
+        above where it lay (`lay_z_m`); how far above that it is seen is the result's `key`.
+        Else TaskFailedError(`failure`)."""
         if (seen := await self._seen_m(name)) is None:
             return
-        height = task.result[key] = float(seen[2] - base_z_m)
-        if height < HELD_RISE_FRACTION * APPROACH_M:
+        risen = task.result[key] = float(seen[2] - lay_z_m)
+        if risen < held_m - HELD_SAG_M:
             raise TaskFailedError(
-                f"{failure}: it is seen {height * 100:.1f} cm above {base}, "
-                f"at {np.round(seen, 3).tolist()} m"
+                f"{failure}: it is seen {risen * 100:.1f} cm above where it lay, not "
+                f"{held_m * 100:.1f} cm as held, at {np.round(seen, 3).tolist()} m"
             )
 
     async def _pick_place(self, task: Task) -> None:
@@ -380,32 +382,54 @@ class TaskRunner:
             (release + up, "place approach"),
         ):
             await self._require_reachable(point, what)
-        task.result = {"object": name, "rise_m": None, "carried_m": None, "place_error_m": None}
+        task.result = {
+            "object": name,
+            "lifted_m": None,
+            "carried_m": None,
+            "place_error_m": None,
+            "released_m": None,
+        }
+        # Tracked at the start or never: an untracked object costs no waits later.
+        seen_first = await self._seen_m(name)
+        watched = name if seen_first is not None else None
         self.runtime.set_gripper(False)
         await self._move(task, grasp + up, "approaching above the object")
         await self._move(task, grasp, "descending to the object")
-        before = await self._seen_m(name)
+        # Where it lies, as the gripper reaches it (its markers may be hidden now: then as
+        # the task found it).
+        before = await self._seen_m(watched)
+        lay = before if before is not None else seen_first
+        held_carried = float((release + up - grasp)[2])  # above where it lay, while carried
         self.runtime.set_gripper(True)
         task.progress = "closing the gripper"
         await self._wait(0.5)
         await self._move(task, grasp + up, "lifting")
-        if before is not None:
-            lifted = f"the gripper did not hold the {name}"
-            await self._check_held(task, name, before[2], "rise_m", lifted, "where it lay")
+        if watched is not None and lay is not None:
+            failure = f"the gripper did not hold the {watched}"
+            await self._check_held(task, watched, lay[2], APPROACH_M, "lifted_m", failure=failure)
         await self._move(task, release + up, "carrying")
-        if before is not None:
-            fell = f"the {name} fell while carried"
-            await self._check_held(task, name, place[2], "carried_m", fell, "the place point")
+        if watched is not None and lay is not None:
+            failure = f"the {watched} fell while carried"
+            await self._check_held(
+                task, watched, lay[2], held_carried, "carried_m", failure=failure
+            )
         await self._move(task, release, "descending to the place point")
         self.runtime.set_gripper(False)
         task.progress = "releasing"
         await self._wait(0.4)
         await self._move(task, release + up, "retreating")
-        if (placed := await self._seen_m(name)) is not None:
-            error = task.result["place_error_m"] = math.dist(placed[:2], place[:2])
-            if error > PLACE_TOLERANCE_M:
-                raise TaskFailedError(
-                    f"the {name} lies {error * 100:.1f} cm from the place point "
-                    f"(tolerance {PLACE_TOLERANCE_M * 100:.0f} cm), seen at "
-                    f"{np.round(placed, 3).tolist()} m"
-                )
+        if (placed := await self._seen_m(watched)) is None or lay is None:
+            return
+        risen = task.result["released_m"] = float(placed[2] - lay[2])
+        error = task.result["place_error_m"] = math.dist(placed[:2], place[:2])
+        if risen > held_carried - HELD_SAG_M / 2:  # still where the gripper holds it
+            raise TaskFailedError(
+                f"the gripper did not release the {watched}: after the retreat it is seen "
+                f"{risen * 100:.1f} cm above where it lay, at {np.round(placed, 3).tolist()} m"
+            )
+        if error > PLACE_TOLERANCE_M:
+            raise TaskFailedError(
+                f"the {watched} lies {error * 100:.1f} cm from the place point "
+                f"(tolerance {PLACE_TOLERANCE_M * 100:.0f} cm), seen at "
+                f"{np.round(placed, 3).tolist()} m"
+            )

@@ -541,7 +541,8 @@ def test_a_flickering_hold_is_one_episode_with_two_events(stepper: Stepper) -> N
 def test_the_valve_bridge_s_own_fault_is_shown_as_one_episode(stepper: Stepper) -> None:
     """A valve state whose `fault` says the bridge vented (its watchdog, a gap of commands):
     `faults` names it while the bridge reports it, the arm goes on holding, and the episode
-    is one event raised and one cleared; a lost bridge's last report is not shown."""
+    is one event raised and one cleared; a fault in a state the next one cleared before the
+    step counts too; a lost bridge's last report is not shown."""
     events: list[tuple[str, bool]] = []
     stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
     stepper.tick(n=3)
@@ -561,6 +562,13 @@ def test_the_valve_bridge_s_own_fault_is_shown_as_one_episode(stepper: Stepper) 
         ("valve bridge: command timeout: vented", True),
         ("valve bridge: command timeout: vented", False),
     ]
+    stepper.tick(n=round(EPISODE_GAP_S / 0.005) + 1)
+    vented = ValveState(seq=1, t_ns=0, pressure_pa=[0.0] * N, fault="command timeout: vented")
+    stepper.loop.saw_valve_state(vented)  # arrived between two steps, cleared by the newest
+    stepper.tick()
+    assert stepper.loop.faults == ["valve bridge: command timeout: vented"]
+    stepper.tick()
+    assert stepper.loop.faults == []
     report("command timeout: vented")
     stepper.link.valves_alive = False
     stepper.tick()

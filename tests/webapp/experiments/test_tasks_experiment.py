@@ -117,8 +117,9 @@ def test_pick_in_reach_succeeds_judged_from_the_plant(live: CellThread) -> None:
     final = live.run(live.cell.snapshot()).object_m
     checked = r["task_result"]
     assert checked["object"] == "object"
-    assert checked["rise_m"] > 0.5 * APPROACH_M
-    assert checked["carried_m"] > 0.5 * APPROACH_M
+    assert checked["lifted_m"] == pytest.approx(APPROACH_M, abs=0.005)
+    assert checked["carried_m"] == pytest.approx(APPROACH_M + 0.005, abs=0.005)
+    assert abs(checked["released_m"]) < 0.003  # back on the table
     assert checked["place_error_m"] <= PLACE_TOLERANCE_M
     assert np.linalg.norm(final[:2] - np.array(task.place_xy_m)) <= PLACE_TOLERANCE_M
     assert final[2] == pytest.approx(live.cell.scene.table_z_m)
@@ -134,6 +135,7 @@ def test_pick_from_container_into_the_other_roll(live: CellThread) -> None:
     assert task.target_container == "tape_roll_2"
     r = run_clean(live, task, start)
     assert r["success"], r
+    assert r["task_status"] == "succeeded", r  # the task's own checks agree with the plant
     assert live.cell.scene.inside("object", "tape_roll_2")
 
 
