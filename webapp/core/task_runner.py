@@ -47,7 +47,7 @@ DEFAULT_OBJECT_HEIGHT_M = 0.03
 PICK_RADIUS_M = 0.03
 """The object picked is the scene object whose bottom centre is this close to the pick
 point, horizontally [m]."""
-HELD_SAG_M = 0.02
+HELD_SAG_M = 0.015
 """A held object is seen no more than this below where the gripper holds it [m]."""
 PLACE_TOLERANCE_M = 0.02
 """A placed object lies this close to the place point, horizontally [m]."""

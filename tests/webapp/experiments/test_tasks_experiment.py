@@ -16,7 +16,7 @@ import pytest
 
 from control.description import load_description
 from webapp.cli import main
-from webapp.core.task_runner import APPROACH_M
+from webapp.core.task_runner import APPROACH_M, HELD_SAG_M
 from webapp.experiments.live_cell import LiveCell
 from webapp.experiments.tasks import (
     JITTER_M,
@@ -117,8 +117,9 @@ def test_pick_in_reach_succeeds_judged_from_the_plant(live: CellThread) -> None:
     final = live.run(live.cell.snapshot()).object_m
     checked = r["task_result"]
     assert checked["object"] == "object"
-    assert checked["lifted_m"] == pytest.approx(APPROACH_M, abs=0.005)
-    assert checked["carried_m"] == pytest.approx(APPROACH_M + 0.005, abs=0.005)
+    # Held under the tip, which carries the object's weight a few mm low at most.
+    assert APPROACH_M - HELD_SAG_M < checked["lifted_m"] < APPROACH_M + 0.005
+    assert APPROACH_M - HELD_SAG_M < checked["carried_m"] < APPROACH_M + 0.01
     assert abs(checked["released_m"]) < 0.003  # back on the table
     assert checked["place_error_m"] <= PLACE_TOLERANCE_M
     assert np.linalg.norm(final[:2] - np.array(task.place_xy_m)) <= PLACE_TOLERANCE_M
