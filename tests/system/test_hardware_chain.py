@@ -22,12 +22,14 @@ import pytest
 from sopra_test_support import REPO, free_port, process_running, wait_for
 
 from control.description import DEFAULT_DESCRIPTION_PATH
+from hw.festo.bridge import WATCHDOG_FAULT
 from hw.qualisys.config import load_qualisys_settings
+from webapp.core.control_loop import VALVE_BRIDGE_SAYS
 
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = "hwchain"
 SCENE_BODIES = ("object", "tape_roll_1", "tape_roll_2", "table")
-VENTED = "valve bridge: command timeout"
+VENTED = VALVE_BRIDGE_SAYS + WATCHDOG_FAULT
 ATTEMPTS = 3
 """Pick-and-place runs at most, while the bridge's watchdog vented the one before."""
 

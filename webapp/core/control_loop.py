@@ -40,6 +40,8 @@ LATCHED_SUFFIX = "vented, latched until POST /api/reset"
 STEP_FAILED = f"internal error in the control step (see the server log): {LATCHED_SUFFIX}"
 STEP_ERROR_LOG_S = 5.0
 """A step error is logged with its traceback at most this often [s]."""
+VALVE_BRIDGE_SAYS = "valve bridge: "
+"""Prefix of a fault the valve bridge reports of itself (`valve_bridge_fault`)."""
 _log = logging.getLogger(__name__)
 
 
@@ -308,7 +310,7 @@ class ControlLoop:
             return []
         fault = measured[0].fault if measured is not None else None
         fault = fault if fault is not None else seen
-        return [] if fault is None else [f"valve bridge: {fault}"]
+        return [] if fault is None else [VALVE_BRIDGE_SAYS + fault]
 
     def step(self, now_ns: int) -> None:
         """One control period."""

@@ -335,16 +335,20 @@ class Runtime:
         with self.control.lock:
             return self.control.telemetry(time.monotonic_ns())
 
+    def _tracked_positions(self) -> dict[str, list[float]]:
+        """The scene bodies of the newest mocap frame, valid ones only, by name [m]."""
+        latest = self.link.latest_mocap if self.link else None
+        if latest is None:
+            return {}
+        return {
+            b.name: list(b.position_m)
+            for b in latest[0].bodies
+            if b.valid and b.name not in ARM_BODIES and not b.name.startswith("seg")
+        }
+
     def scene_objects(self) -> list[SceneObjectInfo]:
         """Scene objects at their newest mocap poses (kinds and sizes from the catalog)."""
-        positions: dict[str, list[float]] = {}
-        latest = self.link.latest_mocap if self.link else None
-        if latest is not None:
-            positions = {
-                b.name: list(b.position_m)
-                for b in latest[0].bodies
-                if b.valid and b.name not in ARM_BODIES and not b.name.startswith("seg")
-            }
+        positions = self._tracked_positions()
         out = []
         for name, obj in self.scene_catalog.items():
             pos = positions.get(name, [float(v) for v in obj.position_m])
@@ -354,12 +358,8 @@ class Runtime:
     def tracked_position_m(self, name: str) -> Array | None:
         """`name`'s position in the newest mocap frame [m]; None unless it is there and valid
         (an untracked or occluded object: the catalog's position says nothing of it now)."""
-        latest = self.link.latest_mocap if self.link else None
-        if latest is not None:
-            for body in latest[0].bodies:
-                if body.name == name and body.valid:
-                    return np.array(body.position_m, dtype=float)
-        return None
+        position = self._tracked_positions().get(name)
+        return None if position is None else np.array(position)
 
     # --- commands (loop thread) ------------------------------------------------------------
     def _require_control(self) -> ControlLoop:

@@ -352,14 +352,21 @@ class TaskRunner:
         return seen
 
     async def _check_held(
-        self, task: Task, name: str, lay_z_m: float, held_m: float, key: str, *, failure: str
+        self,
+        task: Task,
+        name: str | None,
+        lay: Array | None,
+        held_m: float,
+        key: str,
+        *,
+        failure: str,
     ) -> None:
         """The object seen no more than `HELD_SAG_M` below where the gripper holds it, `held_m`
-        above where it lay (`lay_z_m`); how far above that it is seen is the result's `key`.
-        Else TaskFailedError(`failure`)."""
-        if (seen := await self._seen_m(name)) is None:
+        above where it lay (`lay`); how far above that it is seen is the result's `key`. Else
+        TaskFailedError(`failure`). Nothing to check for an object not watched (None)."""
+        if lay is None or (seen := await self._seen_m(name)) is None:
             return
-        risen = task.result[key] = float(seen[2] - lay_z_m)
+        risen = task.result[key] = float(seen[2] - lay[2])
         if risen < held_m - HELD_SAG_M:
             raise TaskFailedError(
                 f"{failure}: it is seen {risen * 100:.1f} cm above where it lay, not "
@@ -404,15 +411,11 @@ class TaskRunner:
         task.progress = "closing the gripper"
         await self._wait(0.5)
         await self._move(task, grasp + up, "lifting")
-        if watched is not None and lay is not None:
-            failure = f"the gripper did not hold the {watched}"
-            await self._check_held(task, watched, lay[2], APPROACH_M, "lifted_m", failure=failure)
+        failure = f"the gripper did not hold the {watched}"
+        await self._check_held(task, watched, lay, APPROACH_M, "lifted_m", failure=failure)
         await self._move(task, release + up, "carrying")
-        if watched is not None and lay is not None:
-            failure = f"the {watched} fell while carried"
-            await self._check_held(
-                task, watched, lay[2], held_carried, "carried_m", failure=failure
-            )
+        failure = f"the {watched} fell while carried"
+        await self._check_held(task, watched, lay, held_carried, "carried_m", failure=failure)
         await self._move(task, release, "descending to the place point")
         self.runtime.set_gripper(False)
         task.progress = "releasing"
