@@ -91,7 +91,8 @@ class BridgeChildren:
         self.restart_max_s = restart_max_s
         self.ran_well_s = ran_well_s
         self.procs = [subprocess.Popen(cmd) for cmd in commands]
-        self._started_s = [time.monotonic()] * len(commands)
+        self.started_s = [time.monotonic()] * len(commands)
+        """Per child: when it was last started [s, monotonic] (the restart waits count from it)."""
         self._wait_s = [0.0] * len(commands)
         """Per child: the wait before its last restart (0 before any) [s]."""
         self._due_s: list[float | None] = [None] * len(commands)
@@ -118,15 +119,15 @@ class BridgeChildren:
             due = self._due_s[i]
             if due is None:  # seen exited for the first time
                 last = self._wait_s[i]
-                if not last or now - self._started_s[i] >= self.ran_well_s:
+                if not last or now - self.started_s[i] >= self.ran_well_s:
                     wait = self.restart_every_s
                 else:  # doubled, never past the most (no exponent to overflow in a long run)
                     wait = min(2.0 * last, self.restart_max_s)
                 self._wait_s[i] = wait
-                due = self._due_s[i] = self._started_s[i] + wait
+                due = self._due_s[i] = self.started_s[i] + wait
             if now < due:
                 continue
-            self._started_s[i] = now
+            self.started_s[i] = now
             try:
                 self.procs[i] = subprocess.Popen(self.commands[i])
             except OSError as exc:  # tried again after the same wait; the watcher goes on

@@ -117,15 +117,16 @@ def test_a_bridge_runs_every_thread_under_the_scheduling_it_reports(
 
 
 def _restart_times(children: BridgeChildren, restarts: int) -> tuple[list[float], list[str]]:
-    """Call `check` every 20 ms until `restarts` restarts of child 0: the start times (the
-    first start, then each restart) [s, monotonic] and the lines."""
-    starts, lines = [time.monotonic()], []
-    deadline = starts[0] + 120.0
+    """Call `check` every 20 ms until `restarts` restarts of child 0: its start times as the
+    watcher took them (the first start, then each restart) [s, monotonic] and the lines.
+    (A clock read after `check` would be late by each spawn's own time, which varies.)"""
+    starts, lines = [children.started_s[0]], []
+    deadline = time.monotonic() + 120.0
     while len(lines) < restarts:
         assert time.monotonic() < deadline, f"only {len(lines)} restarts in 120 s: {lines}"
         new = children.check()
         if new:
-            starts.append(time.monotonic())
+            starts.append(children.started_s[0])
             lines += new
         time.sleep(0.02)
     return starts, lines
