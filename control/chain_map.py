@@ -147,9 +147,19 @@ class ChainMap:
 
     def evaluate(self, q: NDArray[np.float64], q_dot: NDArray[np.float64]) -> ChainState:
         """ξ, ξ̇, Jm, J̇m and J̇m·q̇ at (q, q̇) (float arrays of length nq)."""
-        q, q_dot = np.asarray(q, dtype=float), np.asarray(q_dot, dtype=float)
+        return self.evaluate_into(q, q_dot, self.zeros())
+
+    def zeros(self) -> ChainState:
+        """A zeroed ChainState of this chain's shapes (a buffer for `evaluate_into`)."""
         n_xi, nq = self.n_xi, self.nq
         z = np.zeros
-        out = ChainState(z(n_xi), z(n_xi), z((n_xi, nq)), z((n_xi, nq)), z(n_xi))
+        return ChainState(z(n_xi), z(n_xi), z((n_xi, nq)), z((n_xi, nq)), z(n_xi))
+
+    def evaluate_into(
+        self, q: NDArray[np.float64], q_dot: NDArray[np.float64], out: ChainState
+    ) -> ChainState:
+        """`evaluate` written into `out` (from `zeros()`, reused call after call): the map
+        writes every entry that can be nonzero, and the rest of Jm and J̇m stay zero."""
+        q, q_dot = np.asarray(q, dtype=float), np.asarray(q_dot, dtype=float)
         _evaluate(q, q_dot, self._lengths_m, self._sections, *out)
         return out

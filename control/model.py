@@ -100,14 +100,18 @@ def _pull_back(
     J_tip = J_world[:3] Jm into the zeroed outputs (nle = c_ξ + g_ξ, Pinocchio's)."""
     n_xi, nq = Jm.shape
     MJ = np.zeros((n_xi, nq))
+    for k in range(n_xi):
+        for a in range(nq):
+            jka = Jm[k, a]
+            if jka == 0.0:  # Jm has at most two nonzero columns per row: skip the rest
+                continue
+            for r in range(n_xi):
+                MJ[r, a] += M[r, k] * jka
     c_xi = np.empty(n_xi)
     for r in range(n_xi):
         acc = nle[r] - g[r]
         for k in range(n_xi):
-            m = M[r, k]
-            acc += m * xi_ddot_bias[k]
-            for a in range(nq):
-                MJ[r, a] += m * Jm[k, a]
+            acc += M[r, k] * xi_ddot_bias[k]
         c_xi[r] = acc
     for k in range(n_xi):
         for a in range(nq):
@@ -136,6 +140,8 @@ class Robot:
         self.model = pin.buildModelFromXML(robot_urdf(description))
         self.model.gravity.linear = np.array([0.0, 0.0, -description.gravity_m_s2])
         self.data = self.model.createData()
+        self._chain_scratch = self.chain.zeros()
+        """The chain map's output inside `update` and `forward_terms`, reused like `data`."""
         expected = section_joint_names(description)
         if list(self.model.names)[1:] != expected or self.model.nq != self.chain.n_xi:
             raise RuntimeError("Pinocchio's joint order differs from the chain map's ξ order")
@@ -186,7 +192,8 @@ class Robot:
     def update(self, q: Array, q_dot: Array) -> ModelUpdate:
         """All model terms at (q, q̇): dynamics, tip pose, tip Jacobian and J̇q̇."""
         model, data = self.model, self.data
-        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate(q, q_dot)  # ξ̈ when q̈ = 0
+        # ξ̈ when q̈ = 0; into this robot's own buffer (like `data`): none of it leaves here
+        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate_into(q, q_dot, self._chain_scratch)
         frame = self._tip_frame
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         # One pass for B_ξ, c_ξ + g_ξ, g_ξ and the joint Jacobians (the binding hands back
@@ -210,7 +217,7 @@ class Robot:
         Skips the tip's J̇q̇ and the second kinematics pass of `update`.
         """
         model, data = self.model, self.data
-        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate(q, q_dot)
+        xi, xi_dot, Jm, _, xi_ddot = self.chain.evaluate_into(q, q_dot, self._chain_scratch)
         # The WORLD convention also places the joints (data.oMi) and fills the world joint
         # Jacobians (data.J), so no computeJointJacobians pass is needed for J_tip.
         M = pin.crba(model, data, xi, pin.Convention.WORLD)

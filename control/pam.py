@@ -58,11 +58,18 @@ class PamModel:
     """Weight the curves were measured with (stage + arm) [N]."""
     _curves: tuple[Array, Array, Array] = field(init=False, repr=False, compare=False)
     """Positions, contraction and relaxation pressures as arrays (for the compiled code)."""
+    _thresholds_m_s: tuple[float, float] = field(init=False, repr=False, compare=False)
+    """Contraction and relaxation threshold velocities [m/s]."""
+    _weight_pa: float = field(init=False, repr=False, compare=False)
+    """`weight_pressure_pa`, computed once: the controller asks for it every step."""
 
     def __post_init__(self) -> None:
         p = self.prismatic
         curves = (p.pam_curve_position_m, p.pam_contraction_pa, p.pam_relaxation_pa)
         object.__setattr__(self, "_curves", tuple(np.array(c, dtype=float) for c in curves))
+        thresholds = (p.pam_contraction_threshold_m_s, p.pam_relaxation_threshold_m_s)
+        object.__setattr__(self, "_thresholds_m_s", thresholds)
+        object.__setattr__(self, "_weight_pa", self.nominal_weight_n / p.pam_force_per_pa_m2)
 
     def contraction_pa(self, q_p_m: float) -> float:
         """p_s,c(q_p): static pressure while contracting [Pa]."""
@@ -76,20 +83,19 @@ class PamModel:
 
     def contraction_weight(self, q_p_dot_m_s: float) -> float:
         """Blend weight of the contraction curve in [0, 1] for a stage velocity [m/s]."""
-        p = self.prismatic
-        lo, hi = p.pam_contraction_threshold_m_s, p.pam_relaxation_threshold_m_s
+        lo, hi = self._thresholds_m_s
         return _contraction_weight(lo, hi, q_p_dot_m_s)
 
     def static_pressure_pa(self, q_p_m: float, q_p_dot_m_s: float) -> float:
         """p_s(q_p, q̇_p) of eq. 2 [Pa]."""
-        p = self.prismatic
-        lo, hi = p.pam_contraction_threshold_m_s, p.pam_relaxation_threshold_m_s
-        return _static_pressure(*self._curves, lo, hi, q_p_m, q_p_dot_m_s)
+        xs, contraction, relaxation = self._curves
+        lo, hi = self._thresholds_m_s
+        return _static_pressure(xs, contraction, relaxation, lo, hi, q_p_m, q_p_dot_m_s)
 
     @property
     def weight_pressure_pa(self) -> float:
         """W/α: PAM pressure that carries the nominal weight alone [Pa]."""
-        return self.nominal_weight_n / self.prismatic.pam_force_per_pa_m2
+        return self._weight_pa
 
     def zero_force_pressure_pa(self, q_p_m: float, q_p_dot_m_s: float) -> float:
         """p₀ = p_s − W/α: the pressure at which the PAMs exert no net force [Pa].
@@ -97,4 +103,4 @@ class PamModel:
         With eq. 3 the PAMs pull up with α·(p_M − p₀); at p_M = p_s that is exactly the
         nominal weight, which is what the static curves were measured against.
         """
-        return self.static_pressure_pa(q_p_m, q_p_dot_m_s) - self.weight_pressure_pa
+        return self.static_pressure_pa(q_p_m, q_p_dot_m_s) - self._weight_pa

@@ -144,3 +144,18 @@ def test_compiled_map_equals_its_python_source(arm: Robot, rng: np.random.Genera
         for a, b in zip(ours, theirs, strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(ours.xi_ddot_bias, ours.Jm_dot @ q_dot, rtol=1e-12, atol=1e-15)
+
+
+def test_a_reused_buffer_gives_what_a_fresh_one_gives(arm: Robot, rng: np.random.Generator) -> None:
+    """`evaluate_into` one buffer, state after state (as `Robot.update` does): each result is
+    exactly `evaluate`'s on fresh zeros, straight (zero bends) after bent and bent after
+    straight, so nothing of an earlier state is left in the buffer."""
+    chain = arm.chain
+    buffer = chain.zeros()
+    qs = [*random_q(arm, rng, 5), *small_bend_qs(arm), np.zeros(arm.nq), *random_q(arm, rng, 3)]
+    for q in qs:
+        q_dot = rng.normal(0.0, 1.0, arm.nq)
+        reused = chain.evaluate_into(q, q_dot, buffer)
+        assert reused is buffer
+        for a, b in zip(reused, chain.evaluate(q, q_dot), strict=True):
+            np.testing.assert_array_equal(a, b)

@@ -470,6 +470,29 @@ def test_forward_terms_equal_the_full_update(arm: Robot, rng: np.random.Generato
         np.testing.assert_allclose(p_tip, full.T_world_tip[:3, 3], atol=1e-12)
 
 
+def test_update_is_the_same_whatever_was_updated_before(
+    arm: Robot, rng: np.random.Generator
+) -> None:
+    """`update` and `forward_terms` reuse the robot's chain buffer: after other states, they
+    give exactly a fresh robot's terms, and a result kept from before is not overwritten."""
+    qs = _test_qs(arm, rng, 6)
+    q_dots = [rng.normal(0.0, 0.5, arm.nq) for _ in qs]
+    kept = [arm.update(q, q_dot) for q, q_dot in zip(qs, q_dots, strict=True)]
+    for q, q_dot, before in zip(qs, q_dots, kept, strict=True):
+        fresh = Robot(arm.description)
+        ours, theirs = arm.update(q, q_dot), fresh.update(q, q_dot)
+        for a, b, c in zip(
+            (*ours.dynamics, ours.T_world_tip, ours.J_tip, ours.Jdot_qdot_tip),
+            (*theirs.dynamics, theirs.T_world_tip, theirs.J_tip, theirs.Jdot_qdot_tip),
+            (*before.dynamics, before.T_world_tip, before.J_tip, before.Jdot_qdot_tip),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(c, b)
+        for a, b in zip(arm.forward_terms(q, q_dot), fresh.forward_terms(q, q_dot), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_compiled_pull_back_equals_the_products(arm: Robot, rng: np.random.Generator) -> None:
     """B = Jmᵀ B_ξ Jm, c = Jmᵀ(nle − g_ξ + B_ξ J̇m q̇), g = Jmᵀ g_ξ and J_tip = J[:3] Jm,
     compiled (control/jit.py), equal numpy's products on random matrices of the arm's sizes
