@@ -55,6 +55,7 @@ def bench_control_step(
     period_s: float | None = None,
     realtime: bool = False,
     with_baseline: bool = False,
+    busy_wait: bool = False,
 ) -> dict[str, float]:
     """Per-step time of estimate + model + control + allocation [µs], on plant frames.
 
@@ -64,13 +65,17 @@ def bench_control_step(
     realtime: run under the loop's SCHED_FIFO priority, if permitted (in a thread of its own).
     with_baseline: after each step, time the bare Pinocchio calls of its model update on the
     same state (`bare_pinocchio_p50`, `bare_pinocchio_p99`).
+    busy_wait: with `period_s`, spin on the clock between steps instead of sleeping, so the
+    CPU never idles: what a step costs a period after the last one without any wake-up.
     """
     if realtime:
         out: list[dict[str, float] | BaseException] = []
 
         def work() -> None:
             try:
-                out.append(_paced_steps_at_loop_priority(robot, steps, period_s, with_baseline))
+                out.append(
+                    _paced_steps_at_loop_priority(robot, steps, period_s, with_baseline, busy_wait)
+                )
             except BaseException as exc:  # raised again on the calling thread
                 out.append(exc)
 
@@ -80,21 +85,21 @@ def bench_control_step(
         if isinstance(out[0], BaseException):
             raise out[0]
         return out[0]
-    return _control_steps(robot, steps, period_s, with_baseline)
+    return _control_steps(robot, steps, period_s, with_baseline, busy_wait)
 
 
 def _paced_steps_at_loop_priority(
-    robot: Robot, steps: int, period_s: float | None, with_baseline: bool
+    robot: Robot, steps: int, period_s: float | None, with_baseline: bool, busy_wait: bool
 ) -> dict[str, float]:
     _label, restore = raise_thread_priority(CONTROL_PRIORITY)
     try:
-        return _control_steps(robot, steps, period_s, with_baseline)
+        return _control_steps(robot, steps, period_s, with_baseline, busy_wait)
     finally:
         restore()
 
 
 def _control_steps(
-    robot: Robot, steps: int, period_s: float | None, with_baseline: bool
+    robot: Robot, steps: int, period_s: float | None, with_baseline: bool, busy_wait: bool
 ) -> dict[str, float]:
     plant = SimPlant(robot.description, PlantConfig())
     mocap = MocapSynth(plant, plant.config, np.random.default_rng(0))
@@ -116,7 +121,11 @@ def _control_steps(
     for frame in frames:
         if period_s is not None:
             next_s += period_s
-            time.sleep(max(0.0, next_s - clock()))
+            if busy_wait:
+                while clock() < next_s:
+                    pass
+            else:
+                time.sleep(max(0.0, next_s - clock()))
         t0 = clock()
         est = estimator.update(frame.seq, frame.t_ns, frame_bodies(frame))
         if est is not None:

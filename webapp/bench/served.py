@@ -6,8 +6,9 @@ websocket client a browser is to viser, no rendering). Per phase: CPU of the ser
 `sopra bridge sim` [% of one core, from /proc], the loop's deadline misses beside the
 machine's floor (a bare process ticking at the loop's rate and priority over the same
 window), the loop's compute p50 beside an isolated control step measured in the same run
-(back to back, and alone at the loop's rate and priority: on a VM a step after a sleep costs
-2–3× a warm one, a floor the served process cannot remove), stale-mocap holds per minute,
+(back to back; alone at the loop's rate and priority; and alone at that rate busy-waiting
+between steps: on a VM a step a period after the last costs 2–3× a warm one whether the CPU
+slept or spun meanwhile, a floor the served process cannot remove), stale-mocap holds per minute,
 and the frames and bytes the viewer client received.
 """
 
@@ -77,6 +78,9 @@ class ServedBench:
     """The control step back to back in this process [µs] (`bench_control_step`)."""
     paced_step_p50_us: float
     """The same step alone, one per loop period at the loop's priority [µs]."""
+    busy_step_p50_us: float
+    """The same, with a busy wait between the steps instead of a sleep [µs]: near
+    `paced_step_p50_us`, the cost of a cold step is not the wake-up's."""
     idle: ServedPhase
     one_viewer: ServedPhase
 
@@ -90,7 +94,8 @@ class ServedBench:
         lines = [
             f"served system (sopra serve + sopra bridge sim, SIMULATION; loop {self.rate_hz:g} Hz, "
             f"{self.scheduling}); isolated control step p50 {self.isolated_step_p50_us:.0f} µs "
-            f"back to back, {self.paced_step_p50_us:.0f} µs alone at {self.rate_hz:g} Hz"
+            f"back to back, {self.paced_step_p50_us:.0f} µs alone at {self.rate_hz:g} Hz "
+            f"({self.busy_step_p50_us:.0f} µs busy-waiting between steps instead of sleeping)"
         ]
         for p in (self.idle, self.one_viewer):
             lines.append(
@@ -169,6 +174,9 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
     # The same steps paced at the loop's rate and priority, alone: what a step costs here
     # when it runs once per period, before anything else in the served process competes.
     paced = bench_control_step(robot, int(5 * rate_hz), 1.0 / rate_hz, realtime)["p50"]
+    # And with the CPU kept busy between them (normal scheduling: a spin at the loop's
+    # priority would hold a core from everything else): no idle CPU to wake.
+    busy = bench_control_step(robot, int(2 * rate_hz), 1.0 / rate_hz, busy_wait=True)["p50"]
     with served("benchserved", None, realtime) as (pid, api_port, viser_port, _startup):
         children = _children(pid)
         if len(children) != 1:
@@ -189,6 +197,7 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
         scheduling=loop["scheduling"],
         isolated_step_p50_us=isolated,
         paced_step_p50_us=paced,
+        busy_step_p50_us=busy,
         idle=idle,
         one_viewer=one_viewer,
     )

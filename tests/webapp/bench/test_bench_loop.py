@@ -1,10 +1,14 @@
-"""The loop bench's machine floor: the bare ticking process and the coincidence count."""
+"""The loop bench's machine floor: the bare ticking process and the coincidence count; the
+control step paced by a sleep or by a busy wait."""
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
-from webapp.bench.loop import bare_ticks, covered_fraction, misses_beside
+from control.model import load_robot
+from webapp.bench.loop import bare_ticks, bench_control_step, covered_fraction, misses_beside
 
 
 def test_misses_beside_counts_ticks_of_events_near_a_floor_miss() -> None:
@@ -39,3 +43,21 @@ def test_covered_fraction_merges_overlapping_windows() -> None:
     )
     assert covered_fraction([], 10 * ms, 1000 * ms) == 0.0
     assert covered_fraction([t * ms for t in range(0, 1000, 5)], 10 * ms, 1000 * ms) == 1.0
+
+
+def test_a_paced_step_sleeps_or_spins_between_steps() -> None:
+    """One step per period either way; the busy wait keeps the CPU on the clock in between,
+    the sleep leaves it idle. Both make the same frames and run the same steps, so the
+    busy wait's extra CPU time is its spinning: most of the paced time, even when other
+    processes take a share of the CPU (normal scheduling)."""
+    robot = load_robot()
+    steps, period_s = 200, 0.004
+    paced_s = steps * period_s
+    cpu_s, results = {}, {}
+    for busy_wait in (False, True):
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        results[busy_wait] = bench_control_step(robot, steps, period_s, busy_wait=busy_wait)
+        assert time.perf_counter() - wall0 >= paced_s  # the frames come first, then the steps
+        cpu_s[busy_wait] = time.process_time() - cpu0
+    assert results[False]["p50"] > 0.0 and results[True]["p50"] > 0.0
+    assert cpu_s[True] - cpu_s[False] > 0.25 * paced_s

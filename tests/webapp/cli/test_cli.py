@@ -172,6 +172,7 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
     assert 0.3 < api["startup_page_s"] < 60 and 0.3 < api["startup_arm_holding_s"] < 60
     served = doc["served"]
     assert served["isolated_step_p50_us"] > 0 and served["paced_step_p50_us"] > 0
+    assert served["busy_step_p50_us"] > 0
     for phase in ("idle", "one_viewer"):
         assert served[phase]["steps"] > 0 and 0 <= served[phase]["server_cpu_pct"] <= 200
         # Compute of the phase's own steps: fewer than its ticks, most of them.
