@@ -61,7 +61,8 @@ def bench_control_step(
 
     period_s: None steps back to back (warm caches: the step's own cost); else one step per
     period on an absolute schedule, sleeping between, as the control loop runs (on these VMs
-    a step after a 5 ms sleep takes 2–3× as long: cold caches and a vCPU woken from idle).
+    a step after a 5 ms sleep takes 2–4× as long: cold caches, as cold after 5 ms of
+    `busy_wait`; docs/architecture.md, "Control loop").
     realtime: run under the loop's SCHED_FIFO priority, if permitted (in a thread of its own).
     with_baseline: after each step, time the bare Pinocchio calls of its model update on the
     same state (`bare_pinocchio_p50`, `bare_pinocchio_p99`).

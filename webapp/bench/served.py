@@ -7,7 +7,7 @@ websocket client a browser is to viser, no rendering). Per phase: CPU of the ser
 machine's floor (a bare process ticking at the loop's rate and priority over the same
 window), the loop's compute p50 beside an isolated control step measured in the same run
 (back to back; alone at the loop's rate and priority; and alone at that rate busy-waiting
-between steps: on a VM a step a period after the last costs 2–3× a warm one whether the CPU
+between steps: on a VM a step a period after the last costs 2–4× a warm one whether the CPU
 slept or spun meanwhile, a floor the served process cannot remove), stale-mocap holds per minute,
 and the frames and bytes the viewer client received.
 """
