@@ -68,7 +68,10 @@ def bench_control_step(
     same state (`bare_pinocchio_p50`, `bare_pinocchio_p99`).
     busy_wait: with `period_s`, spin on the clock between steps instead of sleeping, so the
     CPU never idles: what a step costs a period after the last one without any wake-up.
+    Not with `realtime` (the spin would hold a core at the loop's priority).
     """
+    if busy_wait and (period_s is None or realtime):
+        raise ValueError("busy_wait needs a period_s, and normal scheduling (realtime=False)")
     if realtime:
         out: list[dict[str, float] | BaseException] = []
 

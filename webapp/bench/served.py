@@ -15,6 +15,7 @@ and the frames and bytes the viewer client received.
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import subprocess
 import time
@@ -79,8 +80,9 @@ class ServedBench:
     paced_step_p50_us: float
     """The same step alone, one per loop period at the loop's priority [µs]."""
     busy_step_p50_us: float
-    """The same, with a busy wait between the steps instead of a sleep [µs]: near
-    `paced_step_p50_us`, the cost of a cold step is not the wake-up's."""
+    """The same under normal scheduling, with a busy wait between the steps instead of a
+    sleep [µs] (NaN in a document from before it was measured): near `paced_step_p50_us`,
+    the cost of a cold step is not the wake-up's."""
     idle: ServedPhase
     one_viewer: ServedPhase
 
@@ -88,7 +90,7 @@ class ServedBench:
     def from_dict(cls, d: dict[str, Any]) -> ServedBench:
         """The inverse of `dataclasses.asdict` (the `--json` document back)."""
         phases = {k: ServedPhase(**d[k]) for k in ("idle", "one_viewer")}
-        return cls(**{**d, **phases})
+        return cls(**{"busy_step_p50_us": math.nan, **d, **phases})
 
     def format_report(self) -> str:
         lines = [
@@ -176,7 +178,7 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
     paced = bench_control_step(robot, int(5 * rate_hz), 1.0 / rate_hz, realtime)["p50"]
     # And with the CPU kept busy between them (normal scheduling: a spin at the loop's
     # priority would hold a core from everything else): no idle CPU to wake.
-    busy = bench_control_step(robot, int(2 * rate_hz), 1.0 / rate_hz, busy_wait=True)["p50"]
+    busy = bench_control_step(robot, int(5 * rate_hz), 1.0 / rate_hz, busy_wait=True)["p50"]
     with served("benchserved", None, realtime) as (pid, api_port, viser_port, _startup):
         children = _children(pid)
         if len(children) != 1:

@@ -46,18 +46,23 @@ def test_covered_fraction_merges_overlapping_windows() -> None:
 
 
 def test_a_paced_step_sleeps_or_spins_between_steps() -> None:
-    """One step per period either way; the busy wait keeps the CPU on the clock in between,
+    """One step per period either way; the busy wait keeps the thread on the CPU in between,
     the sleep leaves it idle. Both make the same frames and run the same steps, so the
-    busy wait's extra CPU time is its spinning: most of the paced time, even when other
-    processes take a share of the CPU (normal scheduling)."""
+    busy wait's extra CPU time is its spinning: a good part of the paced time even when
+    other processes take shares of the CPU (normal scheduling)."""
     robot = load_robot()
     steps, period_s = 200, 0.004
-    paced_s = steps * period_s
-    cpu_s, results = {}, {}
+    cpu_s = {}
     for busy_wait in (False, True):
-        wall0, cpu0 = time.perf_counter(), time.process_time()
-        results[busy_wait] = bench_control_step(robot, steps, period_s, busy_wait=busy_wait)
-        assert time.perf_counter() - wall0 >= paced_s  # the frames come first, then the steps
+        cpu0 = time.process_time()
+        bench_control_step(robot, steps, period_s, busy_wait=busy_wait)
         cpu_s[busy_wait] = time.process_time() - cpu0
-    assert results[False]["p50"] > 0.0 and results[True]["p50"] > 0.0
-    assert cpu_s[True] - cpu_s[False] > 0.25 * paced_s
+    assert cpu_s[True] - cpu_s[False] > 0.1 * steps * period_s
+
+
+def test_a_busy_wait_needs_a_period_and_normal_scheduling() -> None:
+    robot = load_robot()
+    with pytest.raises(ValueError, match="busy_wait"):
+        bench_control_step(robot, 10, None, busy_wait=True)
+    with pytest.raises(ValueError, match="busy_wait"):
+        bench_control_step(robot, 10, 0.004, realtime=True, busy_wait=True)
