@@ -77,9 +77,7 @@ def bench_control_step(
 
         def work() -> None:
             try:
-                out.append(
-                    _paced_steps_at_loop_priority(robot, steps, period_s, with_baseline, busy_wait)
-                )
+                out.append(_paced_steps_at_loop_priority(robot, steps, period_s, with_baseline))
             except BaseException as exc:  # raised again on the calling thread
                 out.append(exc)
 
@@ -93,11 +91,11 @@ def bench_control_step(
 
 
 def _paced_steps_at_loop_priority(
-    robot: Robot, steps: int, period_s: float | None, with_baseline: bool, busy_wait: bool
+    robot: Robot, steps: int, period_s: float | None, with_baseline: bool
 ) -> dict[str, float]:
     _label, restore = raise_thread_priority(CONTROL_PRIORITY)
-    try:
-        return _control_steps(robot, steps, period_s, with_baseline, busy_wait)
+    try:  # never a busy wait (refused with realtime)
+        return _control_steps(robot, steps, period_s, with_baseline, busy_wait=False)
     finally:
         restore()
 

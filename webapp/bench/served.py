@@ -15,7 +15,6 @@ and the frames and bytes the viewer client received.
 from __future__ import annotations
 
 import asyncio
-import math
 import os
 import subprocess
 import time
@@ -81,8 +80,7 @@ class ServedBench:
     """The same step alone, one per loop period at the loop's priority [µs]."""
     busy_step_p50_us: float
     """The same under normal scheduling, with a busy wait between the steps instead of a
-    sleep [µs] (NaN in a document from before it was measured): near `paced_step_p50_us`,
-    the cost of a cold step is not the wake-up's."""
+    sleep [µs]: near `paced_step_p50_us`, the cost of a cold step is not the wake-up's."""
     idle: ServedPhase
     one_viewer: ServedPhase
 
@@ -90,7 +88,7 @@ class ServedBench:
     def from_dict(cls, d: dict[str, Any]) -> ServedBench:
         """The inverse of `dataclasses.asdict` (the `--json` document back)."""
         phases = {k: ServedPhase(**d[k]) for k in ("idle", "one_viewer")}
-        return cls(**{"busy_step_p50_us": math.nan, **d, **phases})
+        return cls(**{**d, **phases})
 
     def format_report(self) -> str:
         lines = [
