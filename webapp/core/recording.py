@@ -211,7 +211,7 @@ class Recorder:
         rotate_s: float = 60.0,
         rotate_bytes: int = 64 * 2**20,
         flush_s: float = 1.0,
-        drain_s: float = 0.25,
+        drain_s: float = 0.05,
         max_queue: int = 100_000,
     ) -> None:
         if min(rotate_s, rotate_bytes, flush_s, drain_s, max_queue) <= 0:
@@ -221,8 +221,8 @@ class Recorder:
         self.flush_s = flush_s
         self.drain_s = drain_s
         """The writer wakes this often and takes the whole queue (producers never wake it).
-        A quarter of `flush_s`: each wake-up costs the idle server's CPU, and a quarter second
-        of messages (about 150) is little memory (docs/architecture.md, "Recorder")."""
+        Short on purpose: every 0.25 s, its larger batches held up the control loop
+        (docs/architecture.md, "Recorder")."""
         self.max_queue = max_queue
         self.directory: Path | None = None
         self.files: list[Path] = []
