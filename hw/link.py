@@ -264,6 +264,7 @@ class Link(_Endpoint):
         self._latest_mocap: tuple[MocapFrame, int] | None = None
         self._latest_valve_state: tuple[ValveState, int] | None = None
         self._alive = {"valves": False, "mocap": False}
+        self._valves_alive_since_ns: int | None = None
         self._inbox: deque[tuple[Arrival[Any], Any, int]] = deque()
         self._wake_after_ns = -(2**62)
         """Messages arriving later than this (clock_ns) wake the loop: nobody polls [ns]."""
@@ -405,6 +406,8 @@ class Link(_Endpoint):
         if self._closing or self._alive[name] == alive:
             return
         self._alive[name] = alive
+        if name == "valves":
+            self._valves_alive_since_ns = self._clock_ns() if alive else None
         if self._on_alive is not None:
             self._on_alive(name, alive)
 
@@ -444,6 +447,12 @@ class Link(_Endpoint):
     def valves_alive(self) -> bool:
         """True while a valve bridge's liveliness token is present."""
         return self._alive["valves"]
+
+    @property
+    def valves_alive_since_ns(self) -> int | None:
+        """When the valve bridge's token appeared, as this loop saw it (clock_ns) [ns]; None
+        while none is up."""
+        return self._valves_alive_since_ns
 
     @property
     def mocap_alive(self) -> bool:

@@ -350,7 +350,8 @@ def test_bridge_drops_malformed_commands_and_keeps_working(endpoint: str, closin
 
 
 def test_valves_alive_follows_the_bridge_token(endpoint: str, closing: Closer) -> None:
-    """valves_alive turns True when the bridge declares its token and False when it closes."""
+    """valves_alive turns True when the bridge declares its token and False when it closes;
+    valves_alive_since_ns is when the loop saw it appear (None while none is up)."""
 
     async def main() -> None:
         loop_thread = threading.get_ident()
@@ -365,13 +366,18 @@ def test_valves_alive_follows_the_bridge_token(endpoint: str, closing: Closer) -
         closing(link)
         link.start()
         assert not link.valves_alive and not link.mocap_alive
+        assert link.valves_alive_since_ns is None
+        before_ns = time.monotonic_ns()
         bridge = BridgeLink(ZenohSettings.bridge(endpoint), KEYS, N, mocap=False)
         closing(bridge)
         bridge.start()
         await wait_for(lambda: link.valves_alive, "valves_alive")
+        since_ns = link.valves_alive_since_ns
+        assert since_ns is not None and before_ns < since_ns <= time.monotonic_ns()
         assert not link.mocap_alive
         bridge.close()
         await wait_for(lambda: not link.valves_alive, "valves_alive to drop")
+        assert link.valves_alive_since_ns is None
         assert changes == [("valves", True, loop_thread), ("valves", False, loop_thread)]
 
     asyncio.run(main())

@@ -42,6 +42,11 @@ STEP_ERROR_LOG_S = 5.0
 """A step error is logged with its traceback at most this often [s]."""
 VALVE_BRIDGE_SAYS = "valve bridge: "
 """Prefix of a fault the valve bridge reports of itself (`valve_bridge_fault`)."""
+VALVE_STATE_SILENT_S = 0.5
+"""A connected valve bridge that sent no valve state for this long is shown as silent [s]
+(the wire asks ≥ 50 Hz of it: 25 periods, beyond any stall a loaded machine showed)."""
+VALVE_BRIDGE_SILENT = "valve bridge silent: no valve state for"
+"""Start of the fault a silent valve bridge raises (its token up, no `valves/state`)."""
 _log = logging.getLogger(__name__)
 
 
@@ -301,16 +306,29 @@ class ControlLoop:
         if state.fault is not None:
             self._valve_fault_seen = state.fault
 
-    def valve_bridge_fault(self) -> list[str]:
+    def valve_bridge_fault(self, now_ns: int) -> list[str]:
         """The fault the connected valve bridge reports (its watchdog vented, its terminal not
-        answering) in its newest state or one since the last step, as a fault text."""
-        measured = self.link.latest_valve_state
+        answering) in its newest state or one since the last step, as a fault text; and
+        whether it went silent: no state for `VALVE_STATE_SILENT_S` since the newest one or
+        since its token appeared. Silence is shown, not latched: the commands still go out
+        and the bridge's own watchdog owns its valves; a bridge that is gone latches
+        (`Runtime`)."""
+        link = self.link
+        measured = link.latest_valve_state
         seen, self._valve_fault_seen = self._valve_fault_seen, None
-        if not self.link.valves_alive:
+        if not link.valves_alive:
             return []
         fault = measured[0].fault if measured is not None else None
         fault = fault if fault is not None else seen
-        return [] if fault is None else [VALVE_BRIDGE_SAYS + fault]
+        faults = [] if fault is None else [VALVE_BRIDGE_SAYS + fault]
+        heard_ns = link.valves_alive_since_ns
+        if measured is not None and (heard_ns is None or measured[1] > heard_ns):
+            heard_ns = measured[1]
+        if heard_ns is not None:
+            silence_s = age_s(now_ns, heard_ns)
+            if silence_s > VALVE_STATE_SILENT_S:
+                faults.append(f"{VALVE_BRIDGE_SILENT} {silence_s * 1e3:.0f} ms")
+        return faults
 
     def step(self, now_ns: int) -> None:
         """One control period."""
@@ -357,7 +375,7 @@ class ControlLoop:
                 faults.append("target unreachable: holding")
         self._holding = bool(faults) and faults[0].endswith("holding pressures")
         faults += self.missing_bridges()
-        faults += self.valve_bridge_fault()
+        faults += self.valve_bridge_fault(now_ns)
         self._send(pressure)
         if ran and fresh:  # the first command computed from this frame
             self.stats.latency_us.append((self.clock_ns() - self._frame_arrival_ns) / 1e3)

@@ -38,7 +38,12 @@ from hw.messages import (
     decode_valve_command,
 )
 from hw.session import ZenohSettings, open_session
-from webapp.core.control_loop import STEP_FAILED, ControlLoop
+from webapp.core.control_loop import (
+    STEP_FAILED,
+    VALVE_BRIDGE_SILENT,
+    VALVE_STATE_SILENT_S,
+    ControlLoop,
+)
 
 KEYS = Keys()
 N = 8
@@ -349,6 +354,55 @@ def test_killed_bridge_makes_the_loop_safe_and_vent(
         assert all(p == 0.0 for c in vented for p in c.pressure_pa)
         assert all(p == 0.0 for p in last.pressure_pa)
         assert age is not None and age > 0.5
+
+    asyncio.run(main())
+
+
+def _silent(faults: list[str]) -> bool:
+    return any(f.startswith(VALVE_BRIDGE_SILENT) for f in faults)
+
+
+def test_a_stopped_bridge_is_shown_silent_until_it_runs_again(
+    endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
+) -> None:
+    """SIGSTOP the bridge (a hung process: its token stays up, nothing comes): the first
+    step more than VALVE_STATE_SILENT_S after the newest valve state names the silence, the
+    step before it does not; SIGCONT, and the silence fault goes once states come again."""
+
+    async def main() -> None:
+        async with running_loop(endpoint, description) as h:
+            await start_bridge(h, spawn_bridge, endpoint)
+            await asyncio.sleep(0.3)
+            pid = h.bridges[0].proc.pid
+            t_stop_ns = time.monotonic_ns()
+            os.kill(pid, signal.SIGSTOP)
+            heard: list[int] = []
+            try:
+
+                def silent_now() -> bool:
+                    if not _silent(h.loop.faults):
+                        return False
+                    assert h.link.latest_valve_state is not None
+                    heard.append(h.link.latest_valve_state[1])
+                    return True
+
+                await wait_until(silent_now, "the silence fault", 5.0)
+                alive_while_silent = h.link.valves_alive
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            await wait_until(lambda: not _silent(h.loop.faults), "the silence to end", 5.0)
+            steps = list(h.loop.steps_seen)
+
+        assert alive_while_silent  # the token was still up: silent, not gone
+        after = [s for s in steps if s.t_ns > t_stop_ns]
+        i = next(k for k, s in enumerate(after) if _silent(s.faults))
+        first, before = after[i], after[i - 1]
+        print(
+            f"\nsilence shown {(first.t_ns - heard[0]) * 1e-6:.0f} ms after the newest valve "
+            f"state ({(first.t_ns - t_stop_ns) * 1e-6:.0f} ms after SIGSTOP): {first.faults}"
+        )
+        assert (first.t_ns - heard[0]) * 1e-9 > VALVE_STATE_SILENT_S
+        assert (before.t_ns - heard[0]) * 1e-9 <= VALVE_STATE_SILENT_S
 
     asyncio.run(main())
 

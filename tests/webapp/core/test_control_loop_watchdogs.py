@@ -31,6 +31,8 @@ from hw.sim.mocap import MocapSynth
 from hw.sim.plant import SimPlant
 from webapp.core.control_loop import (
     STEP_FAILED,
+    VALVE_BRIDGE_SILENT,
+    VALVE_STATE_SILENT_S,
     ControlLoop,
     next_tick_after,
 )
@@ -57,8 +59,9 @@ class FakeLink:
 
     def __init__(self) -> None:
         self.latest_mocap: tuple[MocapFrame, int] | None = None
-        self.latest_valve_state = None
+        self.latest_valve_state: tuple[ValveState, int] | None = None
         self.valves_alive = True
+        self.valves_alive_since_ns: int | None = None  # set by a test: when the bridge came
         self.mocap_alive = True
         self.is_open = False  # events are not published
         self.commands: list[ValveCommand] = []
@@ -547,29 +550,66 @@ def test_the_valve_bridge_s_own_fault_is_shown_as_one_episode(stepper: Stepper) 
     stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
     stepper.tick(n=3)
 
-    def report(fault: str | None) -> None:
-        state = ValveState(seq=stepper.loop.seq, t_ns=0, pressure_pa=[0.0] * N, fault=fault)
-        stepper.link.latest_valve_state = (state, stepper.now_ns)
+    def report(fault: str | None, n: int = 1) -> None:
+        """`n` ticks, each with a valve state (as a bridge sends one every period)."""
+        for _ in range(n):
+            state = ValveState(seq=stepper.loop.seq, t_ns=0, pressure_pa=[0.0] * N, fault=fault)
+            stepper.link.latest_valve_state = (state, stepper.now_ns)
+            stepper.tick()
 
-    report("command timeout: vented")
-    stepper.tick(n=3)
+    report("command timeout: vented", n=3)
     assert stepper.loop.faults == ["valve bridge: command timeout: vented"]
     assert stepper.loop.mode == "holding"
-    report(None)
-    stepper.tick(n=round(EPISODE_GAP_S / 0.005) + 1)
+    report(None, n=round(EPISODE_GAP_S / 0.005) + 1)
     assert stepper.loop.faults == []
     assert [(text.split(" (for ")[0], raised) for text, raised in events] == [
         ("valve bridge: command timeout: vented", True),
         ("valve bridge: command timeout: vented", False),
     ]
-    stepper.tick(n=round(EPISODE_GAP_S / 0.005) + 1)
+    report(None, n=round(EPISODE_GAP_S / 0.005) + 1)
     vented = ValveState(seq=1, t_ns=0, pressure_pa=[0.0] * N, fault="command timeout: vented")
     stepper.loop.saw_valve_state(vented)  # arrived between two steps, cleared by the newest
-    stepper.tick()
+    report(None)
     assert stepper.loop.faults == ["valve bridge: command timeout: vented"]
-    stepper.tick()
+    report(None)
     assert stepper.loop.faults == []
-    report("command timeout: vented")
+    state = ValveState(seq=1, t_ns=0, pressure_pa=[0.0] * N, fault="command timeout: vented")
+    stepper.link.latest_valve_state = (state, stepper.now_ns)
+    stepper.link.valves_alive = False
+    stepper.tick()
+    assert stepper.loop.faults == ["valve bridge not connected"]
+
+
+def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(stepper: Stepper) -> None:
+    """A valve bridge whose token is up but which sends no valve state: after
+    `VALVE_STATE_SILENT_S` (counted from its token's appearance, or from its newest state)
+    `faults` names the silence, the arm goes on holding and commands go on; the episode is
+    one event raised and one cleared once states come again; a bridge that is gone is shown
+    as gone, not as silent."""
+    events: list[tuple[str, bool]] = []
+    stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
+    silent_ticks = round(VALVE_STATE_SILENT_S / PERIOD_S)
+    stepper.link.valves_alive_since_ns = stepper.now_ns  # the bridge appears, sends nothing
+    stepper.tick(n=silent_ticks)
+    assert stepper.loop.faults == []  # exactly VALVE_STATE_SILENT_S: not yet
+    sent = len(stepper.link.commands)
+    stepper.tick(n=2)
+    assert stepper.loop.faults == [f"{VALVE_BRIDGE_SILENT} 510 ms"]
+    assert stepper.loop.mode == "holding" and not stepper.loop.latched
+    assert len(stepper.link.commands) == sent + 2  # commands go on
+    assert events == [(f"{VALVE_BRIDGE_SILENT} 505 ms", True)]
+
+    def report(n: int) -> None:
+        for _ in range(n):
+            state = ValveState(seq=stepper.loop.seq, t_ns=0, pressure_pa=[0.0] * N)
+            stepper.link.latest_valve_state = (state, stepper.now_ns)
+            stepper.tick()
+
+    report(round(EPISODE_GAP_S / PERIOD_S) + 1)
+    assert stepper.loop.faults == []
+    assert [raised for _, raised in events] == [True, False]
+    stepper.tick(n=silent_ticks)  # silent again: counted from the newest state, 5 ms before
+    assert stepper.loop.faults == [f"{VALVE_BRIDGE_SILENT} 505 ms"]
     stepper.link.valves_alive = False
     stepper.tick()
     assert stepper.loop.faults == ["valve bridge not connected"]
