@@ -20,6 +20,9 @@ Mode = Literal["running", "holding", "safe", "estop"]
 MODES: Final[tuple[str, ...]] = ("running", "holding", "safe", "estop")
 WXYZ_NORM_TOL: Final = 1e-3
 """Largest accepted | |wxyz| - 1 | of a valid mocap body."""
+VALVE_STATE_MIN_HZ: Final = 50.0
+"""A valve bridge publishes `valves/state` at least this often [Hz]: the server shows one
+that falls silent for 25 such periods (webapp/core/control_loop.py)."""
 _INT64_MAX: Final = 2**63 - 1
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from control.description import DescriptionError, read_description_document
+from hw.messages import VALVE_STATE_MIN_HZ
 
 TABLE: Final = "bridge.festo"
 LAB_CHANNEL_VALVES: Final = (2, 5, 3, 4, 1, 0, 15, 7)
@@ -94,7 +95,7 @@ class FestoSettings:
             raise _fail("gripper_valve", f"valve {self.gripper_valve} is also a channel's")
         _int_in("gripper_closed_mbar", self.gripper_closed_mbar, 0, 0xFFFF)
         for key, low, high, unit in (
-            ("rate_hz", 1.0, 1000.0, "Hz"),
+            ("rate_hz", VALVE_STATE_MIN_HZ, 1000.0, "Hz"),  # valves/state's minimum on the wire
             ("timeout_s", 0.001, 5.0, "s"),
             ("watchdog_s", 0.01, 10.0, "s"),
         ):

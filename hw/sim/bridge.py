@@ -36,7 +36,7 @@ import numpy as np
 from control.description import RobotDescription
 from hw.keys import Keys
 from hw.link import BridgeLink
-from hw.messages import ValveCommand, ValveState
+from hw.messages import VALVE_STATE_MIN_HZ, ValveCommand, ValveState
 from hw.scene import Scene
 from hw.session import ZenohSettings
 from hw.sim.config import PlantConfig
@@ -71,8 +71,11 @@ class BridgeSettings:
     def __post_init__(self) -> None:
         if not 1.0 <= self.mocap_rate_hz <= 1000.0:
             raise ValueError(f"mocap rate must be in [1, 1000] Hz, got {self.mocap_rate_hz}")
-        if not 1.0 <= self.valve_rate_hz <= 1000.0:
-            raise ValueError(f"valve rate must be in [1, 1000] Hz, got {self.valve_rate_hz}")
+        if not VALVE_STATE_MIN_HZ <= self.valve_rate_hz <= 1000.0:
+            raise ValueError(
+                f"valve rate must be in [{VALVE_STATE_MIN_HZ:g}, 1000] Hz (the wire's minimum "
+                f"for valves/state), got {self.valve_rate_hz}"
+            )
         if not 0.005 <= self.valve_timeout_s <= 10.0:
             raise ValueError(f"valve timeout must be in [0.005, 10] s, got {self.valve_timeout_s}")
 

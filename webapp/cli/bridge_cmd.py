@@ -75,7 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     # learn each other's endpoints by gossip); peers don't forward for other peers.
     add_zenoh_flags(p, connect=DEFAULT_ENDPOINT, listen="tcp/127.0.0.1:0")
     p.add_argument("--mocap-rate", type=float, default=200.0, metavar="HZ", help="default 200")
-    p.add_argument("--valve-rate", type=float, default=100.0, metavar="HZ", help="default 100")
+    p.add_argument(
+        "--valve-rate", type=float, default=100.0, metavar="HZ", help="default 100; 50–1000"
+    )
     p.add_argument(
         "--valve-timeout", type=float, default=0.1, metavar="S", help="watchdog (default 0.1 s)"
     )

@@ -23,7 +23,7 @@ from control.estimator import Estimator
 from control.trajectories import Trajectory
 from hw.frames import frame_bodies
 from hw.link import Link, age_s
-from hw.messages import TelemetryState, ValveCommand, ValveState, as_floats
+from hw.messages import VALVE_STATE_MIN_HZ, TelemetryState, ValveCommand, ValveState, as_floats
 from webapp.core.fault_episodes import FaultTracker
 from webapp.core.loop_stats import LoopStats
 from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
@@ -42,9 +42,9 @@ STEP_ERROR_LOG_S = 5.0
 """A step error is logged with its traceback at most this often [s]."""
 VALVE_BRIDGE_SAYS = "valve bridge: "
 """Prefix of a fault the valve bridge reports of itself (`valve_bridge_fault`)."""
-VALVE_STATE_SILENT_S = 0.5
-"""A connected valve bridge that sent no valve state for this long is shown as silent [s]
-(the wire asks ≥ 50 Hz of it: 25 periods, beyond any stall a loaded machine showed)."""
+VALVE_STATE_SILENT_S = 25 / VALVE_STATE_MIN_HZ
+"""A connected valve bridge that sent no valve state for longer than this (0.5 s: 25 periods
+of the wire's slowest, beyond any stall a loaded machine showed) is shown as silent [s]."""
 VALVE_BRIDGE_SILENT = "valve bridge silent: no valve state for"
 """Start of the fault a silent valve bridge raises (its token up, no `valves/state`)."""
 _log = logging.getLogger(__name__)
@@ -309,10 +309,13 @@ class ControlLoop:
     def valve_bridge_fault(self, now_ns: int) -> list[str]:
         """The fault the connected valve bridge reports (its watchdog vented, its terminal not
         answering) in its newest state or one since the last step, as a fault text; and
-        whether it went silent: no state for `VALVE_STATE_SILENT_S` since the newest one or
-        since its token appeared. Silence is shown, not latched: the commands still go out
-        and the bridge's own watchdog owns its valves; a bridge that is gone latches
-        (`Runtime`)."""
+        whether it went silent: no state for longer than `VALVE_STATE_SILENT_S` since the
+        later of its newest state and its token's appearance.
+
+        Silence is shown, not latched: the commands still go out and reach a bridge that is
+        only slow. A hung bridge's watchdog hangs with it, so its valves keep their last
+        setpoints until its token lapses (Zenoh's lease, 10 s), which latches the safe
+        state (`Runtime`); the fault tells the operator before that."""
         link = self.link
         measured = link.latest_valve_state
         seen, self._valve_fault_seen = self._valve_fault_seen, None

@@ -16,9 +16,10 @@ import pytest
         (["--mocap-rate", "0"], "mocap rate"),
         (["--zenoh-connect", "nonsense"], "nonsense"),
         (["--valve-timeout", "0"], "valve timeout"),
+        (["--valve-rate", "49"], "valve rate must be in [50, 1000] Hz (the wire's minimum"),
         (["--plant", "rod", "--rod-links", "0"], "rod_links"),
     ],
-    ids=["mocap-rate-0", "connect-nonsense", "valve-timeout-0", "rod-links-0"],
+    ids=["mocap-rate-0", "connect-nonsense", "valve-timeout-0", "valve-rate-49", "rod-links-0"],
 )
 def test_bad_arguments_exit_2_with_one_line(
     bridge_command: list[str], args: list[str], names: str

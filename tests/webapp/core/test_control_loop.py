@@ -115,6 +115,9 @@ class Step:
     mode: str
     seq: int
     faults: list[str]
+    heard_ns: int | None = None
+    """The later of the newest valve state's arrival and the valve token's appearance, as
+    the step saw them [ns]."""
 
 
 class RecordingLoop(ControlLoop):
@@ -138,7 +141,13 @@ class RecordingLoop(ControlLoop):
         if self.misses_before_slow is not None and self.misses_after_slow is None:
             self.misses_after_slow = self.stats.misses  # the slow step's misses, booked
         super().step(now_ns)
-        self.steps_seen.append(Step(now_ns, self.mode, self.seq, list(self.faults)))
+        heard = [self.link.valves_alive_since_ns]
+        if self.link.latest_valve_state is not None:
+            heard.append(self.link.latest_valve_state[1])
+        known = [t for t in heard if t is not None]
+        self.steps_seen.append(
+            Step(now_ns, self.mode, self.seq, list(self.faults), max(known) if known else None)
+        )
         if self.slow_at_step is not None and self.stats.steps == self.slow_at_step:
             self.misses_before_slow = self.stats.misses
             t0 = time.monotonic()
@@ -365,9 +374,10 @@ def _silent(faults: list[str]) -> bool:
 def test_a_stopped_bridge_is_shown_silent_until_it_runs_again(
     endpoint: str, spawn_bridge: Callable[..., BridgeProcess], description: RobotDescription
 ) -> None:
-    """SIGSTOP the bridge (a hung process: its token stays up, nothing comes): the first
-    step more than VALVE_STATE_SILENT_S after the newest valve state names the silence, the
-    step before it does not; SIGCONT, and the silence fault goes once states come again."""
+    """SIGSTOP the bridge (a hung process: its token stays up, nothing comes): every step
+    from then until the fault clears names the silence exactly when more than
+    VALVE_STATE_SILENT_S passed since the newest valve state it saw (so the first such step
+    does, the one before does not); SIGCONT, and the fault goes once states come again."""
 
     async def main() -> None:
         async with running_loop(endpoint, description) as h:
@@ -376,17 +386,8 @@ def test_a_stopped_bridge_is_shown_silent_until_it_runs_again(
             pid = h.bridges[0].proc.pid
             t_stop_ns = time.monotonic_ns()
             os.kill(pid, signal.SIGSTOP)
-            heard: list[int] = []
             try:
-
-                def silent_now() -> bool:
-                    if not _silent(h.loop.faults):
-                        return False
-                    assert h.link.latest_valve_state is not None
-                    heard.append(h.link.latest_valve_state[1])
-                    return True
-
-                await wait_until(silent_now, "the silence fault", 5.0)
+                await wait_until(lambda: _silent(h.loop.faults), "the silence fault", 5.0)
                 alive_while_silent = h.link.valves_alive
             finally:
                 os.kill(pid, signal.SIGCONT)
@@ -396,13 +397,19 @@ def test_a_stopped_bridge_is_shown_silent_until_it_runs_again(
         assert alive_while_silent  # the token was still up: silent, not gone
         after = [s for s in steps if s.t_ns > t_stop_ns]
         i = next(k for k, s in enumerate(after) if _silent(s.faults))
-        first, before = after[i], after[i - 1]
+        assert i > 0  # the steps right after SIGSTOP were not silent yet
+        end = next(k for k in range(i, len(after)) if not _silent(after[k].faults))
+        first = after[i]
+        assert first.heard_ns is not None
         print(
-            f"\nsilence shown {(first.t_ns - heard[0]) * 1e-6:.0f} ms after the newest valve "
-            f"state ({(first.t_ns - t_stop_ns) * 1e-6:.0f} ms after SIGSTOP): {first.faults}"
+            f"\nsilence shown {(first.t_ns - first.heard_ns) * 1e-6:.0f} ms after the newest "
+            f"valve state ({(first.t_ns - t_stop_ns) * 1e-6:.0f} ms after SIGSTOP), "
+            f"{end - i} steps: {first.faults}"
         )
-        assert (first.t_ns - heard[0]) * 1e-9 > VALVE_STATE_SILENT_S
-        assert (before.t_ns - heard[0]) * 1e-9 <= VALVE_STATE_SILENT_S
+        for s in after[: end + 1]:
+            assert s.heard_ns is not None
+            silence_s = (s.t_ns - s.heard_ns) * 1e-9
+            assert _silent(s.faults) == (silence_s > VALVE_STATE_SILENT_S), (silence_s, s)
 
     asyncio.run(main())
 

@@ -61,7 +61,9 @@ class FakeLink:
         self.latest_mocap: tuple[MocapFrame, int] | None = None
         self.latest_valve_state: tuple[ValveState, int] | None = None
         self.valves_alive = True
-        self.valves_alive_since_ns: int | None = None  # set by a test: when the bridge came
+        # When the bridge's token appeared: unknown (None) unless a test sets it, so the
+        # silence check counts only from valve states here, and tests without them see none.
+        self.valves_alive_since_ns: int | None = None
         self.mocap_alive = True
         self.is_open = False  # events are not published
         self.commands: list[ValveCommand] = []
