@@ -324,14 +324,22 @@ class ControlLoop:
         fault = measured[0].fault if measured is not None else None
         fault = fault if fault is not None else seen
         faults = [] if fault is None else [VALVE_BRIDGE_SAYS + fault]
+        silence_s = self.valve_state_silence_s(now_ns)
+        if silence_s is not None and silence_s > VALVE_STATE_SILENT_S:
+            faults.append(f"{VALVE_BRIDGE_SILENT} {silence_s * 1e3:.0f} ms")
+        return faults
+
+    def valve_state_silence_s(self, now_ns: int) -> float | None:
+        """Time since the later of the newest valve state and the valve bridge's token
+        appearing [s]; None while no valve bridge is up (or neither is known)."""
+        link = self.link
+        if not link.valves_alive:
+            return None
+        measured = link.latest_valve_state
         heard_ns = link.valves_alive_since_ns
         if measured is not None and (heard_ns is None or measured[1] > heard_ns):
             heard_ns = measured[1]
-        if heard_ns is not None:
-            silence_s = age_s(now_ns, heard_ns)
-            if silence_s > VALVE_STATE_SILENT_S:
-                faults.append(f"{VALVE_BRIDGE_SILENT} {silence_s * 1e3:.0f} ms")
-        return faults
+        return None if heard_ns is None else age_s(now_ns, heard_ns)
 
     def step(self, now_ns: int) -> None:
         """One control period."""

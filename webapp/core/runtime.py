@@ -38,7 +38,7 @@ from hw.link import Link
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState, ValveState
 from hw.scene import default_scene
 from hw.session import DEFAULT_ENDPOINT, ZenohSettings
-from webapp.core.control_loop import ControlLoop, check_rate_hz
+from webapp.core.control_loop import VALVE_STATE_SILENT_S, ControlLoop, check_rate_hz
 from webapp.core.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.core.recording import Recorder
 from webapp.core.scheduling import spawning_at
@@ -437,7 +437,8 @@ class Runtime:
             self.event("fault", "e-stop latched: all channels vented")
 
     def rearm_blocker(self) -> str | None:
-        """Why `reset` would refuse now (no fresh mocap, no valve bridge), None if it can."""
+        """Why `reset` would refuse now (no fresh mocap, no valve bridge or a silent one), None
+        if it can."""
         control = self._require_control()
         with control.lock:
             est = control.estimator.estimate
@@ -455,8 +456,14 @@ class Runtime:
                     f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
                     "ago); re-arming needs live frames (see GET /api/health)"
                 )
+            silence_s = control.valve_state_silence_s(control.clock_ns())
         if self.link is not None and not self.link.valves_alive:
             return "cannot re-arm: the valve bridge is not connected (see GET /api/health)"
+        if silence_s is not None and silence_s > VALVE_STATE_SILENT_S:
+            return (
+                f"cannot re-arm: the valve bridge sends no valve state (newest "
+                f"{silence_s * 1e3:.0f} ms ago); re-arming needs a bridge that answers"
+            )
         return None
 
     def reset(self) -> bool:

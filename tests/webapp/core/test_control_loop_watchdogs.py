@@ -582,12 +582,15 @@ def test_the_valve_bridge_s_own_fault_is_shown_as_one_episode(stepper: Stepper) 
     assert stepper.loop.faults == ["valve bridge not connected"]
 
 
-def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(stepper: Stepper) -> None:
+def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(
+    stepper: Stepper, description: RobotDescription
+) -> None:
     """A valve bridge whose token is up but which sends no valve state: after
     `VALVE_STATE_SILENT_S` (counted from its token's appearance, or from its newest state)
-    `faults` names the silence, the arm goes on holding and commands go on; the episode is
-    one event raised and one cleared once states come again; a bridge that is gone is shown
-    as gone, not as silent."""
+    `faults` names the silence, the arm goes on holding and commands go on, but a reset is
+    refused; the episode is one event raised and one cleared once states come again; a
+    bridge that is gone is shown as gone, not as silent."""
+    runtime = runtime_of(stepper, description)
     events: list[tuple[str, bool]] = []
     stepper.loop.on_fault = lambda text, raised: events.append((text, raised))
     silent_ticks = round(VALVE_STATE_SILENT_S / PERIOD_S)
@@ -600,6 +603,11 @@ def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(stepper: St
     assert stepper.loop.mode == "holding" and not stepper.loop.latched
     assert len(stepper.link.commands) == sent + 2  # commands go on
     assert events == [(f"{VALVE_BRIDGE_SILENT} 505 ms", True)]
+    assert not runtime.reset()
+    assert runtime.rearm_blocker() == (
+        "cannot re-arm: the valve bridge sends no valve state (newest 510 ms ago); re-arming "
+        "needs a bridge that answers"
+    )
 
     def report(n: int) -> None:
         for _ in range(n):
@@ -610,6 +618,7 @@ def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(stepper: St
     report(round(EPISODE_GAP_S / PERIOD_S) + 1)
     assert stepper.loop.faults == []
     assert [raised for _, raised in events] == [True, False]
+    assert runtime.rearm_blocker() is None
     stepper.tick(n=silent_ticks)  # silent again: counted from the newest state, 5 ms before
     assert stepper.loop.faults == [f"{VALVE_BRIDGE_SILENT} 505 ms"]
     stepper.link.valves_alive = False
