@@ -16,6 +16,7 @@ from webapp.cli.common import (
     stderr,
     zenoh_settings,
 )
+from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB
 
 
 def bridges_of(args: argparse.Namespace) -> tuple[str, ...]:
@@ -60,6 +61,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             robot=args.robot,
             config_path=args.config,
             data_dir=args.data_dir,
+            recordings_max_gb=None if args.recordings_max_gb == 0 else args.recordings_max_gb,
             token=access.token,
             cors_origins=origins,
         )
@@ -127,4 +129,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(repeatable; none by default: no CORS headers)",
     )
     add_data_dir_flag(p)
+    p.add_argument(
+        "--recordings-max-gb",
+        type=float,
+        default=DEFAULT_RECORDINGS_MAX_GB,
+        metavar="GB",
+        help=f"keep the recordings within this size, deleting the oldest first (default "
+        f"{DEFAULT_RECORDINGS_MAX_GB:g}, about 18 h of an idle server; 0 keeps every one)",
+    )
     p.set_defaults(func=cmd_serve)

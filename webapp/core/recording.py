@@ -18,7 +18,8 @@ writer thread takes the whole queue every `drain_s`, encodes, writes chunks and 
 to the OS about every `flush_s`, so after `kill -9` a file is readable up to
 about the last second (`read_recording` reads a file without summary or footer). Files
 rotate every `rotate_s` or `rotate_bytes`, named by their start time (UTC), under the
-directory given to `start()` (`sopra serve`: `<data-dir>/recordings/`).
+directory given to `start()` (`sopra serve`: `<data-dir>/recordings/`); with `max_bytes`,
+each new file deletes the oldest ones until the directory fits (webapp/core/recording_retention.py).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import os
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
@@ -46,6 +47,7 @@ from mcap.writer import CompressionType, Writer
 
 from hw.keys import DEFAULT_ROBOT, NAMESPACE
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState, ValveCommand, ValveState
+from webapp.core.recording_retention import Deleted, prune
 
 log = logging.getLogger(__name__)
 
@@ -213,9 +215,12 @@ class Recorder:
         flush_s: float = 1.0,
         drain_s: float = 0.05,
         max_queue: int = 100_000,
+        max_bytes: int | None = None,
     ) -> None:
         if min(rotate_s, rotate_bytes, flush_s, drain_s, max_queue) <= 0:
             raise ValueError("rotate_s, rotate_bytes, flush_s, drain_s, max_queue must be > 0")
+        if max_bytes is not None and max_bytes <= 0:
+            raise ValueError(f"max_bytes must be > 0 (None: keep every file), got {max_bytes}")
         self.rotate_s = rotate_s
         self.rotate_bytes = rotate_bytes
         self.flush_s = flush_s
@@ -224,6 +229,12 @@ class Recorder:
         Short on purpose: every 0.25 s, its larger batches held up the control loop
         (docs/architecture.md, "Recorder")."""
         self.max_queue = max_queue
+        self.max_bytes = max_bytes
+        """Each new file deletes the directory's oldest recordings until they fit in this
+        (`webapp.core.recording_retention.prune`); None keeps every file."""
+        self.on_deleted: Callable[[Deleted], None] | None = None
+        """Told of each file deleted to keep `max_bytes` (on the thread that opened the new
+        file: `start()`'s, then the writer's)."""
         self.directory: Path | None = None
         self.files: list[Path] = []
         """Files written so far, oldest first (the last one may be open)."""
@@ -315,6 +326,15 @@ class Recorder:
             path = self.directory / f"sopra-{stamp}Z-{n}.mcap"
         self._file = _File(path, self._metadata)
         self.files.append(path)
+        if self.max_bytes is not None:
+            for deleted in prune(self.directory, self.max_bytes, keep=path):
+                with contextlib.suppress(ValueError):
+                    self.files.remove(deleted.path)
+                if self.on_deleted is not None:
+                    try:
+                        self.on_deleted(deleted)
+                    except Exception:  # a listener's bug must not stop the recording
+                        log.exception("on_deleted failed for %s", deleted.path.name)
 
     def _write(self, item: tuple[str, int, int, int, Any]) -> None:
         channel, seq, t_ns, mono_ns, msg = item

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import math
 import threading
 import time
 from collections import deque
@@ -41,6 +42,7 @@ from hw.session import DEFAULT_ENDPOINT, ZenohSettings
 from webapp.core.control_loop import VALVE_STATE_SILENT_S, ControlLoop, check_rate_hz
 from webapp.core.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.core.recording import Recorder
+from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB, GB
 from webapp.core.scheduling import spawning_at
 
 Array = NDArray[np.float64]
@@ -80,6 +82,8 @@ class ServeSettings:
     robot: str = DEFAULT_ROBOT
     config_path: Path | None = None
     data_dir: Path = Path("sopra-data")
+    recordings_max_gb: float | None = DEFAULT_RECORDINGS_MAX_GB
+    """The recordings are kept within this many GB, the oldest deleted first; None keeps all."""
     token: str | None = None
     """Operator token of mutating requests (None: none needed; see `webapp.core.access`)."""
     workspace_samples: int = 20000
@@ -98,6 +102,9 @@ class ServeSettings:
             raise ValueError(f"--bridges must be one of {sets}, got {','.join(self.bridges)}")
         check_rate_hz(self.rate_hz)
         validate_robot_id(self.robot)
+        gb = self.recordings_max_gb
+        if gb is not None and not (math.isfinite(gb) and gb * GB >= 1):
+            raise ValueError(f"--recordings-max-gb must be a positive size in GB, got {gb:g}")
         if self.plant not in ("pcc", "rod") or not 1 <= self.rod_links <= 100:
             raise ValueError(
                 f"--plant pcc|rod and --rod-links 1–100, got {self.plant}, {self.rod_links}"
@@ -161,9 +168,15 @@ class Runtime:
         """Called on the loop thread after mode/target/prismatic changes (e.g. the viewer)."""
         self.lease = ControlLease(settings.lease_s, settings.implicit_lease_s)
         """One commanding client at a time (REST and the viewer share it)."""
-        self.recorder = Recorder()
+        gb = settings.recordings_max_gb
+        self.recorder = Recorder(max_bytes=None if gb is None else round(gb * GB))
         """Records commands, wire traffic and events (idle until the composition root
         starts it)."""
+        self.recorder.on_deleted = lambda d: self.event(
+            "recording",
+            f"deleted the oldest recording {d.path.name} ({d.size_bytes / 1e6:.1f} MB): "
+            f"recordings are kept within {gb:g} GB (--recordings-max-gb)",
+        )
 
     # --- life cycle -----------------------------------------------------------------------
     async def start(self) -> None:

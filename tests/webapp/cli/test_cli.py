@@ -106,6 +106,7 @@ def test_help_of_every_command(command: str) -> None:
         ["monitor", "--robot", "a/b"],
         ["experiment", "tracking", "--plant", "rod", "--rod-links", "0"],
         ["serve", "--plant", "rod", "--rod-links", "101"],
+        ["serve", "--recordings-max-gb", "-1"],
     ],
 )
 def test_bad_flag_values_exit_2(args: list[str]) -> None:
