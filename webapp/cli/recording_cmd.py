@@ -28,8 +28,12 @@ def cmd_list(args: argparse.Namespace) -> int:
     from webapp.core.recording_recovery import summarize
 
     directory = args.data_dir / "recordings"
-    files = recording_files(directory)
-    infos = [summarize(p) for p in files]
+    infos = []
+    for path in recording_files(directory):
+        try:
+            infos.append(summarize(path))
+        except FileNotFoundError:  # deleted meanwhile (a server keeping --recordings-max-gb)
+            continue
     if args.json:
         print(json.dumps(infos))
     elif not infos:

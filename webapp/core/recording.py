@@ -166,7 +166,7 @@ class RecorderStats(NamedTuple):
     dropped: int
     """Messages lost: queue full or a write error."""
     files: int
-    """Files opened so far."""
+    """Files of this recorder still on disk (those `max_bytes` deleted are not counted)."""
 
 
 class _File:
@@ -232,12 +232,12 @@ class Recorder:
         self.max_bytes = max_bytes
         """Each new file deletes the directory's oldest recordings until they fit in this
         (`webapp.core.recording_retention.prune`); None keeps every file."""
-        self.on_deleted: Callable[[Deleted], None] | None = None
-        """Told of each file deleted to keep `max_bytes` (on the thread that opened the new
-        file: `start()`'s, then the writer's)."""
+        self.on_pruned: Callable[[list[Deleted]], None] | None = None
+        """Told of the files each new file deleted to keep `max_bytes`, oldest first (on the
+        thread that opened it: `start()`'s, then the writer's)."""
         self.directory: Path | None = None
         self.files: list[Path] = []
-        """Files written so far, oldest first (the last one may be open)."""
+        """Files written so far and still on disk, oldest first (the last one may be open)."""
         self.error: str | None = None
         """The first write error (recording stops writing after it)."""
         self._metadata: dict[str, str] = {}
@@ -298,8 +298,13 @@ class Recorder:
         directory.mkdir(parents=True, exist_ok=True)
         self.directory = directory
         self._metadata = {"pid": str(os.getpid()), **(metadata or {})}
-        self._open_next()  # fail here (permissions, disk) rather than on the writer thread
+        # The queue first: what the first file's prune reports is recorded too.
         self._queue = q = collections.deque()
+        try:
+            self._open_next()  # fail here (permissions, disk) rather than on the writer thread
+        except BaseException:
+            self._queue = None
+            raise
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, args=(q,), name="recorder", daemon=True)
         self._thread.start()
@@ -326,15 +331,23 @@ class Recorder:
             path = self.directory / f"sopra-{stamp}Z-{n}.mcap"
         self._file = _File(path, self._metadata)
         self.files.append(path)
-        if self.max_bytes is not None:
-            for deleted in prune(self.directory, self.max_bytes, keep=path):
-                with contextlib.suppress(ValueError):
-                    self.files.remove(deleted.path)
-                if self.on_deleted is not None:
-                    try:
-                        self.on_deleted(deleted)
-                    except Exception:  # a listener's bug must not stop the recording
-                        log.exception("on_deleted failed for %s", deleted.path.name)
+        if self.max_bytes is None:
+            return
+        deleted = prune(self.directory, self.max_bytes, keep=path)
+        for gone in deleted:
+            log.info(
+                "deleted %s (%.1f MB) to keep the recordings within %g GB",
+                gone.path.name,
+                gone.size_bytes / 1e6,
+                self.max_bytes / 1e9,
+            )
+            with contextlib.suppress(ValueError):
+                self.files.remove(gone.path)
+        if deleted and self.on_pruned is not None:
+            try:
+                self.on_pruned(deleted)
+            except Exception:  # a listener's bug must not stop the recording
+                log.exception("on_pruned failed")
 
     def _write(self, item: tuple[str, int, int, int, Any]) -> None:
         channel, seq, t_ns, mono_ns, msg = item

@@ -1,17 +1,19 @@
 """Keeping a recordings directory within a size (`prune`): the oldest files go first.
 
 An idle `sopra serve` records about 9 MB a minute (every frame, valve state and command as
-JSON), so a server left running would fill its disk in days. After each rotation the
-recorder deletes the oldest `sopra-*.mcap` files until the rest fit; never the file it
-writes, nor one another process holds (a second server writing into the same directory, or
-a recovery), which keep their lock (webapp/core/recording.py, `_File`).
+JSON), so a server left running would fill its disk in days. As each new file opens (at
+start and at each rotation) the recorder deletes the oldest `sopra-*.mcap` files until the
+rest fit; never the file it writes or a newer one, nor one some process holds locked (a
+second server writing into the same directory, or a recovery: webapp/core/recording.py,
+`_File`).
 """
 
 from __future__ import annotations
 
 import fcntl
+import os
 from pathlib import Path
-from typing import NamedTuple
+from typing import BinaryIO, NamedTuple
 
 GB = 10**9
 """Bytes per GB, as the CLI's `--recordings-max-gb` counts them."""
@@ -27,9 +29,10 @@ class Deleted(NamedTuple):
 
 def prune(directory: Path, max_bytes: int, keep: Path) -> list[Deleted]:
     """Delete the oldest `sopra-*.mcap` in `directory` (by name: their UTC start) until all of
-    them together hold at most `max_bytes`; `keep` (the file being written) and files that
-    another open file holds locked are never deleted. Returns what was deleted, oldest first.
-    A file that vanished or cannot be deleted is passed over."""
+    them together hold at most `max_bytes`. Only files named before `keep` (the file just
+    opened) go, and none that an open file holds locked: another server's newest file may
+    not hold its lock yet. Returns what was deleted, oldest first. A file that vanished or
+    cannot be deleted is passed over."""
     files: list[tuple[Path, int]] = []
     for path in sorted(directory.glob("sopra-*.mcap")):
         try:
@@ -41,7 +44,9 @@ def prune(directory: Path, max_bytes: int, keep: Path) -> list[Deleted]:
     for path, size in files:
         if total <= max_bytes:
             break
-        if path == keep or not _delete_unless_locked(path):
+        if path >= keep:  # the file being written, or another writer's newer one
+            break
+        if not _delete_unless_locked(path):
             continue
         total -= size
         deleted.append(Deleted(path, size))
@@ -53,11 +58,21 @@ def _delete_unless_locked(path: Path) -> bool:
     open file holds the lock, or the file cannot be opened or deleted."""
     try:
         with open(path, "rb") as f:
-            try:
-                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                return False
-            path.unlink()
+            return unlink_held(f, path)
     except OSError:
         return False
+
+
+def unlink_held(f: BinaryIO, path: Path) -> bool:
+    """Lock the open file `f` and unlink `path` if the name still names it; False if another
+    open file holds the lock, or the name now names another file (a recovery's atomic rename
+    between the open and the lock: webapp/core/recording_recovery.py). OSError as unlink's."""
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    held, named = os.fstat(f.fileno()), os.stat(path)
+    if (held.st_dev, held.st_ino) != (named.st_dev, named.st_ino):
+        return False
+    path.unlink()
     return True

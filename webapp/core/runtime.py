@@ -42,7 +42,7 @@ from hw.session import DEFAULT_ENDPOINT, ZenohSettings
 from webapp.core.control_loop import VALVE_STATE_SILENT_S, ControlLoop, check_rate_hz
 from webapp.core.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.core.recording import Recorder
-from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB, GB
+from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB, GB, Deleted
 from webapp.core.scheduling import spawning_at
 
 Array = NDArray[np.float64]
@@ -172,10 +172,21 @@ class Runtime:
         self.recorder = Recorder(max_bytes=None if gb is None else round(gb * GB))
         """Records commands, wire traffic and events (idle until the composition root
         starts it)."""
-        self.recorder.on_deleted = lambda d: self.event(
+        self.recorder.on_pruned = self._recordings_pruned
+        self._pruned_before = False
+
+    def _recordings_pruned(self, deleted: list[Deleted]) -> None:
+        """An event the first time the recordings' cap deletes files (later ones, about one
+        a minute, are only logged: they would crowd the event log)."""
+        if self._pruned_before:
+            return
+        self._pruned_before = True
+        mb = sum(d.size_bytes for d in deleted) / 1e6
+        self.event(
             "recording",
-            f"deleted the oldest recording {d.path.name} ({d.size_bytes / 1e6:.1f} MB): "
-            f"recordings are kept within {gb:g} GB (--recordings-max-gb)",
+            f"recordings reached {self.settings.recordings_max_gb:g} GB (--recordings-max-gb): "
+            f"deleted the {len(deleted)} oldest ({mb:.1f} MB); from now on the oldest go as "
+            "new ones open",
         )
 
     # --- life cycle -----------------------------------------------------------------------
