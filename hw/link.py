@@ -263,8 +263,8 @@ class Link(_Endpoint):
         self._on_alive = on_alive
         self._latest_mocap: tuple[MocapFrame, int] | None = None
         self._latest_valve_state: tuple[ValveState, int] | None = None
-        self._alive = {"valves": False, "mocap": False}
-        self._valves_alive_since_ns: int | None = None
+        self._alive_since_ns: dict[str, int | None] = {"valves": None, "mocap": None}
+        """When each bridge's token appeared (clock_ns), None while it is not up [ns]."""
         self._inbox: deque[tuple[Arrival[Any], Any, int]] = deque()
         self._wake_after_ns = -(2**62)
         """Messages arriving later than this (clock_ns) wake the loop: nobody polls [ns]."""
@@ -403,11 +403,9 @@ class Link(_Endpoint):
             self._on_valve_state(state, arrival_ns)
 
     def _set_alive(self, name: str, alive: bool) -> None:
-        if self._closing or self._alive[name] == alive:
+        if self._closing or (self._alive_since_ns[name] is not None) == alive:
             return
-        self._alive[name] = alive
-        if name == "valves":
-            self._valves_alive_since_ns = self._clock_ns() if alive else None
+        self._alive_since_ns[name] = self._clock_ns() if alive else None
         if self._on_alive is not None:
             self._on_alive(name, alive)
 
@@ -446,18 +444,18 @@ class Link(_Endpoint):
     @property
     def valves_alive(self) -> bool:
         """True while a valve bridge's liveliness token is present."""
-        return self._alive["valves"]
+        return self._alive_since_ns["valves"] is not None
 
     @property
     def valves_alive_since_ns(self) -> int | None:
         """When the valve bridge's token appeared, as this loop saw it (clock_ns) [ns]; None
         while none is up."""
-        return self._valves_alive_since_ns
+        return self._alive_since_ns["valves"]
 
     @property
     def mocap_alive(self) -> bool:
         """True while a mocap bridge's liveliness token is present."""
-        return self._alive["mocap"]
+        return self._alive_since_ns["mocap"] is not None
 
 
 class BridgeLink(_Endpoint):

@@ -324,14 +324,15 @@ class ControlLoop:
         fault = measured[0].fault if measured is not None else None
         fault = fault if fault is not None else seen
         faults = [] if fault is None else [VALVE_BRIDGE_SAYS + fault]
-        silence_s = self.valve_state_silence_s(now_ns)
-        if silence_s is not None and silence_s > VALVE_STATE_SILENT_S:
-            faults.append(f"{VALVE_BRIDGE_SILENT} {silence_s * 1e3:.0f} ms")
+        silent_s = self.valve_bridge_silent_s(now_ns)
+        if silent_s is not None:
+            faults.append(f"{VALVE_BRIDGE_SILENT} {silent_s * 1e3:.0f} ms")
         return faults
 
-    def valve_state_silence_s(self, now_ns: int) -> float | None:
-        """Time since the later of the newest valve state and the valve bridge's token
-        appearing [s]; None while no valve bridge is up (or neither is known)."""
+    def valve_bridge_silent_s(self, now_ns: int) -> float | None:
+        """How long the connected valve bridge has sent no valve state, counted from the
+        later of its newest state and its token's appearance [s], when that is longer than
+        `VALVE_STATE_SILENT_S`; else (or with no valve bridge up) None."""
         link = self.link
         if not link.valves_alive:
             return None
@@ -339,7 +340,10 @@ class ControlLoop:
         heard_ns = link.valves_alive_since_ns
         if measured is not None and (heard_ns is None or measured[1] > heard_ns):
             heard_ns = measured[1]
-        return None if heard_ns is None else age_s(now_ns, heard_ns)
+        if heard_ns is None:
+            return None
+        silent_s = age_s(now_ns, heard_ns)
+        return silent_s if silent_s > VALVE_STATE_SILENT_S else None
 
     def step(self, now_ns: int) -> None:
         """One control period."""

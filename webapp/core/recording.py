@@ -333,7 +333,7 @@ class Recorder:
         self.files.append(path)
         if self.max_bytes is None:
             return
-        deleted = prune(self.directory, self.max_bytes, keep=path)
+        deleted = prune(recording_files(self.directory), self.max_bytes, keep=path)
         for gone in deleted:
             log.info(
                 "deleted %s (%.1f MB) to keep the recordings within %g GB",

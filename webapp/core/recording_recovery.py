@@ -21,7 +21,7 @@ import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, BinaryIO, NamedTuple
 
 from mcap.reader import make_reader
 from mcap.records import Channel, Header, McapRecord, Message, Metadata, Schema
@@ -72,20 +72,21 @@ class RecordingBusyError(RuntimeError):
 
 
 @contextlib.contextmanager
-def _exclusive(path: Path) -> Iterator[None]:
-    """Hold the recording's lock for the block; RecordingBusyError if someone holds it."""
+def exclusive(path: Path) -> Iterator[BinaryIO]:
+    """Hold the recording's lock for the block (the file, open for reading, is given);
+    RecordingBusyError if someone holds it."""
     with open(path, "rb") as f:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise RecordingBusyError(f"{path.name} is being written by a running process") from None
-        yield
+        yield f
 
 
 def being_written(path: Path | str) -> bool:
     """Whether a process holds the recording's lock (writing it, or recovering it)."""
     try:
-        with _exclusive(Path(path)):
+        with exclusive(Path(path)):
             return False
     except RecordingBusyError:
         return True
@@ -96,7 +97,7 @@ def recover(path: Path | str) -> Recovery:
     crash during recovery leaves the original). A file cut before its header reached the
     disk (opened just before the crash) becomes an empty, valid MCAP."""
     path = Path(path)
-    with _exclusive(path):
+    with exclusive(path):
         return _rewrite(path)
 
 
@@ -179,7 +180,7 @@ def recover_directory(directory: Path | str) -> list[Recovery | tuple[Path, str]
             if not original.exists():
                 leftover.unlink(missing_ok=True)
                 continue
-            with _exclusive(original):  # not while another process recovers it
+            with exclusive(original):  # not while another process recovers it
                 leftover.unlink(missing_ok=True)
         except (RecordingBusyError, OSError):
             continue

@@ -10,10 +10,11 @@ second server writing into the same directory, or a recovery: webapp/core/record
 
 from __future__ import annotations
 
-import fcntl
 import os
 from pathlib import Path
 from typing import BinaryIO, NamedTuple
+
+from webapp.core.recording_recovery import RecordingBusyError, exclusive
 
 GB = 10**9
 """Bytes per GB, as the CLI's `--recordings-max-gb` counts them."""
@@ -27,50 +28,39 @@ class Deleted(NamedTuple):
     size_bytes: int
 
 
-def prune(directory: Path, max_bytes: int, keep: Path) -> list[Deleted]:
-    """Delete the oldest `sopra-*.mcap` in `directory` (by name: their UTC start) until all of
-    them together hold at most `max_bytes`. Only files named before `keep` (the file just
-    opened) go, and none that an open file holds locked: another server's newest file may
-    not hold its lock yet. Returns what was deleted, oldest first. A file that vanished or
-    cannot be deleted is passed over."""
-    files: list[tuple[Path, int]] = []
-    for path in sorted(directory.glob("sopra-*.mcap")):
+def prune(files: list[Path], max_bytes: int, keep: Path) -> list[Deleted]:
+    """Delete the oldest of a directory's recordings (`files`, oldest first, as
+    `webapp.core.recording.recording_files` lists them) until all of them together hold at
+    most `max_bytes`. Only files named before `keep` (the file just opened) go, and none a
+    process holds locked: another server's newest file may not hold its lock yet. Returns
+    what was deleted, oldest first. A file that vanished or cannot be deleted is passed
+    over."""
+    sized: list[tuple[Path, int]] = []
+    for path in files:
         try:
-            files.append((path, path.stat().st_size))
+            sized.append((path, path.stat().st_size))
         except OSError:  # deleted meanwhile
             continue
-    total = sum(size for _, size in files)
+    total = sum(size for _, size in sized)
     deleted: list[Deleted] = []
-    for path, size in files:
-        if total <= max_bytes:
+    for path, size in sized:
+        if total <= max_bytes or path >= keep:  # fits, or the new file or a newer one
             break
-        if path >= keep:  # the file being written, or another writer's newer one
-            break
-        if not _delete_unless_locked(path):
+        try:
+            with exclusive(path) as f:
+                if not unlink_if_named(f, path):
+                    continue
+        except (RecordingBusyError, OSError):
             continue
         total -= size
         deleted.append(Deleted(path, size))
     return deleted
 
 
-def _delete_unless_locked(path: Path) -> bool:
-    """Unlink `path` while holding its lock (so nobody takes it meanwhile); False if another
-    open file holds the lock, or the file cannot be opened or deleted."""
-    try:
-        with open(path, "rb") as f:
-            return unlink_held(f, path)
-    except OSError:
-        return False
-
-
-def unlink_held(f: BinaryIO, path: Path) -> bool:
-    """Lock the open file `f` and unlink `path` if the name still names it; False if another
-    open file holds the lock, or the name now names another file (a recovery's atomic rename
-    between the open and the lock: webapp/core/recording_recovery.py). OSError as unlink's."""
-    try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return False
+def unlink_if_named(f: BinaryIO, path: Path) -> bool:
+    """Unlink `path` if it still names the open file `f`; False if it now names another file
+    (a recovery's atomic rename between the open and the lock:
+    webapp/core/recording_recovery.py). OSError as unlink's."""
     held, named = os.fstat(f.fileno()), os.stat(path)
     if (held.st_dev, held.st_ino) != (named.st_dev, named.st_ino):
         return False

@@ -39,7 +39,7 @@ from hw.link import Link
 from hw.messages import MocapFrame, TelemetryEvent, TelemetryState, ValveState
 from hw.scene import default_scene
 from hw.session import DEFAULT_ENDPOINT, ZenohSettings
-from webapp.core.control_loop import VALVE_STATE_SILENT_S, ControlLoop, check_rate_hz
+from webapp.core.control_loop import ControlLoop, check_rate_hz
 from webapp.core.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.core.recording import Recorder
 from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB, GB, Deleted
@@ -480,13 +480,13 @@ class Runtime:
                     f"cannot re-arm: mocap is stale (newest fresh frame {age * 1e3:.0f} ms "
                     "ago); re-arming needs live frames (see GET /api/health)"
                 )
-            silence_s = control.valve_state_silence_s(control.clock_ns())
+            silent_s = control.valve_bridge_silent_s(control.clock_ns())
         if self.link is not None and not self.link.valves_alive:
             return "cannot re-arm: the valve bridge is not connected (see GET /api/health)"
-        if silence_s is not None and silence_s > VALVE_STATE_SILENT_S:
+        if silent_s is not None:
             return (
                 f"cannot re-arm: the valve bridge sends no valve state (newest "
-                f"{silence_s * 1e3:.0f} ms ago); re-arming needs a bridge that answers"
+                f"{silent_s * 1e3:.0f} ms ago); re-arming needs a bridge that answers"
             )
         return None
 

@@ -13,7 +13,7 @@ import pytest
 from control.description import load_description
 from hw.messages import ValveCommand
 from webapp.core.recording import Recorder, read_recording, recording_files
-from webapp.core.recording_retention import Deleted, prune, unlink_held
+from webapp.core.recording_retention import Deleted, prune, unlink_if_named
 from webapp.core.runtime import Runtime, ServeSettings
 
 
@@ -32,8 +32,8 @@ def test_the_oldest_files_go_until_the_rest_fit(tmp_path: Path) -> None:
     a, b, c, d = _files(tmp_path, [400, 300, 200, 100])
     other = tmp_path / "notes.txt"
     other.write_bytes(b"y" * 5000)
-    assert prune(tmp_path, 1000, keep=d) == []  # exactly the cap: nothing goes
-    assert prune(tmp_path, 350, keep=d) == [Deleted(a, 400), Deleted(b, 300)]
+    assert prune(recording_files(tmp_path), 1000, keep=d) == []  # exactly the cap: nothing goes
+    assert prune(recording_files(tmp_path), 350, keep=d) == [Deleted(a, 400), Deleted(b, 300)]
     assert set(tmp_path.iterdir()) == {c, d, other}  # other files are not recordings
 
 
@@ -44,25 +44,25 @@ def test_the_file_being_written_newer_and_locked_files_stay(tmp_path: Path) -> N
     a, b, c, d = _files(tmp_path, [100, 100, 100, 100])
     with open(a, "rb") as held:
         fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        assert prune(tmp_path, 0, keep=c) == [Deleted(b, 100)]
+        assert prune(recording_files(tmp_path), 0, keep=c) == [Deleted(b, 100)]
     assert sorted(tmp_path.iterdir()) == [a, c, d]
-    assert prune(tmp_path, 0, keep=c) == [Deleted(a, 100)]  # its lock released
-    assert prune(tmp_path, 0, keep=c) == [] and c.exists() and d.exists()
+    assert prune(recording_files(tmp_path), 0, keep=c) == [Deleted(a, 100)]  # its lock released
+    assert prune(recording_files(tmp_path), 0, keep=c) == [] and c.exists() and d.exists()
 
 
 def test_a_name_that_now_names_another_file_is_not_deleted(tmp_path: Path) -> None:
     """A recovery renames its rewritten file over the original while holding the original's
-    lock: whoever opened the name before the rename locks the old file, so the new one must
-    not go by its name."""
+    lock: whoever opened the name before the rename then locks the old file, so the new one
+    must not go by its name."""
     (a,) = _files(tmp_path, [100])
     with open(a, "rb") as before_rename:
         fresh = tmp_path / "rewritten"
         fresh.write_bytes(b"z" * 100)
         os.replace(fresh, a)  # the name now names another inode
-        assert not unlink_held(before_rename, a)
+        assert not unlink_if_named(before_rename, a)
     assert a.read_bytes() == b"z" * 100
     with open(a, "rb") as f:
-        assert unlink_held(f, a)  # the same file: it goes
+        assert unlink_if_named(f, a)  # the same file: it goes
     assert not a.exists()
 
 
