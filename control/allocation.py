@@ -68,20 +68,23 @@ class Allocator:
 
     def allocate(self, tau: Array, pam_zero_force_pa: float) -> Allocation:
         """Pressures for the demand τ (nq,) given the PAMs' zero-force pressure p₀ [Pa]."""
-        pressure = np.zeros(self.A.shape[1])
+        tau = np.asarray(tau, dtype=float)
+        # Fresh arrays each call (they leave in the Allocation), made in one numpy call: on
+        # the control thread each call into numpy costs more than these few numbers.
+        out = np.zeros(self.A.shape[1] + 2 * len(tau))
         cut, saturated = _allocate(
-            np.asarray(tau, dtype=float),
+            tau,
             float(pam_zero_force_pa),
             self._pinv,
             self._null,
             self.limits_pa,
             self.a_piston,
             self.a_pam,
-            pressure,
+            self.A,
+            out,
         )
-        delivered = self.A @ pressure
-        delivered[0] -= self.a_pam * pam_zero_force_pa  # minus e, the PAMs' elastic force
-        return Allocation(pressure, delivered, tau - delivered, saturated, cut)
+        n, nq = self.A.shape[1], len(tau)
+        return Allocation(out[:n], out[n : n + nq], out[n + nq :], saturated, cut)
 
 
 @jit("f8(f8, f8)")
@@ -93,7 +96,7 @@ def _fraction(unmet: float, demand: float) -> float:
     return abs(unmet) / abs(demand)
 
 
-@jit("Tuple((f8, b1))(f8[:], f8, f8[:, :, :], f8[:, :], f8[:], f8, f8, f8[:])")
+@jit("Tuple((f8, b1))(f8[:], f8, f8[:, :, :], f8[:, :], f8[:], f8, f8, f8[:, :], f8[:])")
 def _allocate(
     tau: Array,
     pam_zero_force_pa: float,
@@ -102,9 +105,14 @@ def _allocate(
     limits: Array,
     a_piston: float,
     a_pam: float,
-    p: Array,
+    A: Array,
+    out: Array,
 ) -> tuple[float, bool]:
-    """Write the pressures for τ into the zeroed `p`; returns (cut fraction, saturated)."""
+    """Into the zeroed `out`: the pressures for τ (n_channels), the generalized force they
+    deliver, A p − e (nq), and the demand unmet, τ − delivered (nq). Returns (cut fraction,
+    saturated)."""
+    n_ch = A.shape[1]
+    p = out[:n_ch]
     cut = 0.0
     saturated = False
     for i in range(pinv.shape[0]):
@@ -142,4 +150,13 @@ def _allocate(
             p_piston = limits[-2]
             saturated = True
         p[-2] = p_piston
+    nq = A.shape[0]
+    for r in range(nq):
+        f = 0.0
+        for c in range(n_ch):
+            f += A[r, c] * p[c]
+        if r == 0:
+            f -= a_pam * pam_zero_force_pa  # minus e, the PAMs' elastic force
+        out[n_ch + r] = f
+        out[n_ch + nq + r] = tau[r] - f
     return cut, saturated

@@ -149,6 +149,13 @@ def _inverse_dynamics(
     return matvec(B, q_ddot) + matvec(K, q) + matvec(D, q_dot) + c + g
 
 
+@jit("void(f8[:], f8[:], f8, f8)")
+def _integrate(integral: Array, err: Array, dt_s: float, limit: float) -> None:
+    """integral += err·dt_s in place, each entry clamped to [−limit, limit]."""
+    for k in range(integral.shape[0]):
+        integral[k] = min(max(integral[k] + err[k] * dt_s, -limit), limit)
+
+
 @dataclass(frozen=True)
 class Gains:
     """Controller gains and limits (SI units)."""
@@ -377,8 +384,7 @@ class Controller:
         if saturated:  # anti-windup: let the integral leak instead of growing
             self._integral *= max(0.0, 1.0 - dt_s / g.integral_leak_s)
         else:
-            lim = g.integral_limit_m_s
-            self._integral = np.minimum(np.maximum(self._integral + err * dt_s, -lim), lim)
+            _integrate(self._integral, err, dt_s, g.integral_limit_m_s)
         # Stall detection: constrained (allocation saturated, or the prismatic joint held at
         # an end stop the task pushes beyond), not at the target, and no new best distance
         # (by 1 mm) for `stall_s`. Unconstrained steps without progress count down rather

@@ -19,9 +19,9 @@ distort velocities.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +29,17 @@ from numpy.typing import NDArray
 from control.description import RobotDescription
 
 Array = NDArray[np.float64]
+
+
+class BodyPose(Protocol):
+    """What the estimator reads of a mocap body: `Body`, or a wire message's body as it came."""
+
+    @property
+    def position_m(self) -> Sequence[float]: ...
+    @property
+    def wxyz(self) -> Sequence[float]: ...
+    @property
+    def valid(self) -> bool: ...
 
 
 class Body(NamedTuple):
@@ -75,8 +86,15 @@ def _relative_rotation_vector(a: tuple[float, ...], b: tuple[float, ...]) -> tup
     return factor * x, factor * y
 
 
-def configuration_from_bodies(description: RobotDescription, bodies: dict[str, Body]) -> Array:
+def configuration_from_bodies(
+    description: RobotDescription, bodies: Mapping[str, BodyPose]
+) -> Array:
     """q from one frame's bodies (mount, stage, seg1 … seg(n−1), tip); raises EstimatorError."""
+    return np.array(_configuration(description, bodies))
+
+
+def _configuration(description: RobotDescription, bodies: Mapping[str, BodyPose]) -> list[float]:
+    """`configuration_from_bodies` as Python floats."""
     names = ["mount", "stage", *[f"seg{i}" for i in range(1, description.n_segments)], "tip"]
     quats: list[tuple[float, ...]] = []
     positions: list[tuple[float, ...]] = []
@@ -111,7 +129,7 @@ def configuration_from_bodies(description: RobotDescription, bodies: dict[str, B
         wx, wy = _relative_rotation_vector(quats[1 + i], quats[2 + i])
         q[1 + 2 * i] = -wy  # ω = (θy, −θx, ω_z)
         q[2 + 2 * i] = wx
-    return np.array(q)
+    return q
 
 
 @dataclass
@@ -120,8 +138,8 @@ class AlphaBetaFilter:
 
     alpha: float
     beta: float
-    x: Array | None = None
-    v: Array | None = None
+    x: list[float] | None = None
+    v: list[float] | None = None
 
     @staticmethod
     def tuned(bandwidth_hz: float, rate_hz: float) -> AlphaBetaFilter:
@@ -130,15 +148,25 @@ class AlphaBetaFilter:
         wt = 2.0 * math.pi * bandwidth_hz / rate_hz
         return AlphaBetaFilter(alpha=1.0 - math.exp(-2.0 * wt), beta=(1.0 - math.exp(-wt)) ** 2)
 
-    def update(self, z: Array, dt_s: float) -> tuple[Array, Array]:
+    def update(self, z: Sequence[float], dt_s: float) -> tuple[list[float], list[float]]:
+        """Filtered (x, v) after measurement z, dt_s after the last one [z's unit, per s].
+
+        On Python floats: for the few coordinates of a frame, each numpy operation costs
+        more than the arithmetic, most of all on the control thread's first touch after
+        its sleep (docs/architecture.md, "Control loop")."""
         if self.x is None or self.v is None:
-            self.x, self.v = z.copy(), np.zeros_like(z)
+            self.x, self.v = [float(zi) for zi in z], [0.0] * len(z)
             return self.x, self.v
-        x_pred = self.x + dt_s * self.v
-        r = z - x_pred
-        self.x = x_pred + self.alpha * r
-        self.v = self.v + (self.beta / dt_s) * r
-        return self.x, self.v
+        alpha, beta_dt = self.alpha, self.beta / dt_s
+        x: list[float] = []
+        v: list[float] = []
+        for zi, xi, vi in zip(z, self.x, self.v, strict=True):
+            x_pred = xi + dt_s * vi
+            r = zi - x_pred
+            x.append(x_pred + alpha * r)
+            v.append(vi + beta_dt * r)
+        self.x, self.v = x, v
+        return x, v
 
 
 class Estimator:
@@ -164,7 +192,7 @@ class Estimator:
         self._filter = AlphaBetaFilter.tuned(self.bandwidth_hz, self.rate_hz)
         self._last = None
 
-    def update(self, seq: int, t_ns: int, bodies: dict[str, Body]) -> Estimate | None:
+    def update(self, seq: int, t_ns: int, bodies: Mapping[str, BodyPose]) -> Estimate | None:
         """Use one frame; returns the new estimate, or None if the frame was refused."""
         last = self._last
         if last is not None and (seq <= last.seq or t_ns <= last.t_ns):
@@ -172,7 +200,7 @@ class Estimator:
             self.last_error = f"frame {seq} is not newer than frame {last.seq}"
             return None
         try:
-            z = configuration_from_bodies(self.description, bodies)
+            z = _configuration(self.description, bodies)
         except EstimatorError as exc:
             self.rejected += 1
             self.last_error = str(exc)
@@ -181,8 +209,8 @@ class Estimator:
         if last is not None and dt > 0.25:
             self.reset()  # a long gap: velocities from before it mean nothing
         _, q_dot = self._filter.update(z, dt)
-        tip = np.asarray(bodies["tip"].position_m, dtype=float)
+        tip = np.array(bodies["tip"].position_m, dtype=float)
         # Positions as measured (unbiased, no lag); velocities from the filter.
-        self._last = Estimate(z, q_dot.copy(), t_ns, seq, tip)
+        self._last = Estimate(np.array(z), np.array(q_dot), t_ns, seq, tip)
         self.last_error = None
         return self._last

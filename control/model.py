@@ -201,12 +201,15 @@ class Robot:
         pin.computeAllTerms(model, data, xi, xi_dot)
         J_world = pin.getFrameJacobian(model, data, frame, world)
         nq = self.nq
-        B, c, g, J_tip = np.zeros((nq, nq)), np.zeros(nq), np.zeros(nq), np.zeros((3, nq))
+        # The terms leave in the update, so they are fresh each time: rows of one array,
+        # made in one numpy call (on the control thread each call into numpy costs more
+        # than these few numbers).
+        terms = np.zeros((nq + 6, nq))
+        B, c, g, e, J_tip = terms[:nq], terms[nq], terms[nq + 1], terms[nq + 2], terms[nq + 3 :]
         _pull_back(data.M, data.nle, data.g, xi_ddot, J_world, Jm, B, c, g, J_tip)
         pin.forwardKinematics(model, data, xi, xi_dot, xi_ddot)
         T_world_tip = pin.updateFramePlacement(model, data, frame).homogeneous
         jdot_qdot = pin.getFrameClassicalAcceleration(model, data, frame, world).linear
-        e = np.zeros(self.nq)
         e[0] = self._a_pam * self.pam.zero_force_pressure_pa(float(q[0]), float(q_dot[0]))
         dyn = Dynamics(B, c, g, self.K, self.D, self.A, e)
         return ModelUpdate(dyn, T_world_tip, J_tip, np.array(jdot_qdot))

@@ -12,16 +12,17 @@ import math
 
 import msgspec
 
-from control.estimator import Body
+from control.estimator import BodyPose
 from hw.messages import MocapBody, MocapFrame
 
 MOUNT = "mount"
 _IDENTITY = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
 
 
-def frame_bodies(frame: MocapFrame) -> dict[str, Body]:
-    """Estimator input from a frame (already in the mount frame: see `in_mount_frame`)."""
-    return {b.name: Body(b.position_m, b.wxyz, b.valid) for b in frame.bodies}
+def frame_bodies(frame: MocapFrame) -> dict[str, BodyPose]:
+    """Estimator input from a frame (already in the mount frame: see `in_mount_frame`): its
+    bodies by name, as they came."""
+    return {b.name: b for b in frame.bodies}
 
 
 def _conj_mul(a: list[float], b: list[float]) -> list[float]:

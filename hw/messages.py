@@ -15,6 +15,8 @@ from collections.abc import Callable, Sequence
 from typing import Any, Final, Literal, TypeVar, cast
 
 import msgspec
+import numpy as np
+from numpy.typing import NDArray
 
 Mode = Literal["running", "holding", "safe", "estop"]
 MODES: Final[tuple[str, ...]] = ("running", "holding", "safe", "estop")
@@ -436,6 +438,8 @@ class MalformedLog:
             return dict(self._counts)
 
 
-def as_floats(values: Sequence[float]) -> list[float]:
+def as_floats(values: Sequence[float] | NDArray[Any]) -> list[float]:
     """Plain Python floats of a sequence (e.g. a numpy array) for a message field."""
+    if isinstance(values, np.ndarray) and values.dtype.kind == "f":
+        return values.tolist()  # type: ignore[no-any-return]  # a float array's are floats
     return [float(v) for v in values]

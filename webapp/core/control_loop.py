@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import statistics
 import threading
 import time
@@ -115,6 +116,10 @@ class ControlLoop:
         self.mode = "safe"
         self.faults: list[str] = []
         self.target_m: Array | None = None
+        self._hold: tuple[Array, Reference] | None = None
+        """The reference that holds `target_m`, made once for the target it was made for."""
+        self._vent = np.zeros(controller.robot.n_channels)
+        self._vent.setflags(write=False)
         self._trajectory: tuple[Trajectory, int] | None = None
         self.last_output: ControlOutput | None = None
         self.last_command: ValveCommand | None = None
@@ -188,7 +193,12 @@ class ControlLoop:
             if t_s < traj.duration_s:
                 return traj.sample(t_s)
             self._trajectory = None  # ended: hold its end point (target_m), mode "holding"
-        return None if self.target_m is None else Reference.hold(self.target_m)
+        target = self.target_m
+        if target is None:
+            return None
+        if self._hold is None or self._hold[0] is not target:
+            self._hold = (target, Reference.hold(target))
+        return self._hold[1]
 
     def stop(self) -> None:
         """End `run()` after its current tick; safe to call from any thread."""
@@ -350,7 +360,7 @@ class ControlLoop:
         fresh = self._take_frame(now_ns)
         est = self.estimator.estimate
         age = self.frame_age_s(now_ns)
-        pressure = np.zeros(self.controller.robot.n_channels)
+        pressure: Array | list[float] = self._vent
         faults: list[str] = []
         ran = False
         if (
@@ -472,7 +482,8 @@ class ControlLoop:
         q = est.q if est is not None else np.zeros(nq)
         q_dot = est.q_dot if est is not None else np.zeros(nq)
         tip = est.p_world_tip if est is not None else np.zeros(3)
-        target = self.target_m if self.target_m is not None else tip
+        target = as_floats(self.target_m if self.target_m is not None else tip)
+        tip_m = as_floats(tip)
         measured = self.link.latest_valve_state
         age = self.frame_age_s(now_ns)  # of fresh frames: a frozen source shows as stale
         if age is None:
@@ -481,9 +492,9 @@ class ControlLoop:
             t_ns=time.time_ns(),
             q=as_floats(q),
             q_dot=as_floats(q_dot),
-            tip_position_m=as_floats(tip),
-            target_position_m=as_floats(target),
-            tip_error_m=float(np.linalg.norm(target - tip)),
+            tip_position_m=tip_m,
+            target_position_m=target,
+            tip_error_m=math.dist(target, tip_m),
             pressure_pa=list(self.last_command.pressure_pa) if self.last_command else [],
             measured_pressure_pa=list(measured[0].pressure_pa) if measured else [],
             prismatic_enabled=self.controller.prismatic_enabled,
