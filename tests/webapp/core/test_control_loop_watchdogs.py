@@ -624,3 +624,23 @@ def test_a_silent_valve_bridge_is_shown_while_silent_and_not_latched(
     stepper.link.valves_alive = False
     stepper.tick()
     assert stepper.loop.faults == ["valve bridge not connected"]
+
+
+def test_the_hold_reference_is_made_once_per_target(stepper: Stepper) -> None:
+    """Holding a point, every step gets the one reference made for it; a new target (even
+    at the same point) gets a new one, at the new point, from its first step."""
+    here = stepper.loop.estimator.estimate.p_world_tip
+    a, b = here + np.array([0.0, 0.0, 0.01]), here + np.array([0.01, 0.0, 0.0])
+    stepper.loop.set_target(a)
+    stepper.tick(n=3)
+    first, *rest = stepper.refs[-3:]
+    assert all(ref is first for ref in rest)
+    np.testing.assert_array_equal(first.position_m, a)
+    np.testing.assert_array_equal(first.velocity_m_s, np.zeros(3))
+    stepper.loop.set_target(b)
+    stepper.tick()
+    np.testing.assert_array_equal(stepper.refs[-1].position_m, b)
+    stepper.loop.set_target(b.copy())
+    stepper.tick()
+    assert stepper.refs[-1] is not stepper.refs[-2]
+    np.testing.assert_array_equal(stepper.refs[-1].position_m, b)
