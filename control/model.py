@@ -142,6 +142,8 @@ class Robot:
         self.data = self.model.createData()
         self._chain_scratch = self.chain.zeros()
         """The chain map's output inside `update` and `forward_terms`, reused like `data`."""
+        self._zero_xi = np.zeros(self.chain.n_xi)
+        """Zeros that `forward_terms` hands `_pull_back` as g_ξ and J̇m q̇ (read only)."""
         expected = section_joint_names(description)
         if list(self.model.names)[1:] != expected or self.model.nq != self.chain.n_xi:
             raise RuntimeError("Pinocchio's joint order differs from the chain map's ξ order")
@@ -228,9 +230,10 @@ class Robot:
         world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         J_world = pin.getFrameJacobian(model, data, self._tip_frame, world)
         nq = self.nq
-        B, h, J_tip = np.zeros((nq, nq)), np.zeros(nq), np.zeros((3, nq))
-        zero = np.zeros(self.chain.n_xi)  # h_ξ holds every force already: no g, no bias
-        _pull_back(M, h_xi, zero, zero, J_world, Jm, B, h, np.zeros(nq), J_tip)
+        terms = np.zeros((nq + 5, nq))  # fresh each call, in one numpy call (as in `update`)
+        B, h, unused_g, J_tip = terms[:nq], terms[nq], terms[nq + 1], terms[nq + 2 :]
+        zero = self._zero_xi  # h_ξ holds every force already: no g, no bias
+        _pull_back(M, h_xi, zero, zero, J_world, Jm, B, h, unused_g, J_tip)
         p_tip = pin.updateFramePlacement(model, data, self._tip_frame).translation
         return B, h, J_tip, np.array(p_tip)
 

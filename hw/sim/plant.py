@@ -26,7 +26,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.description import RobotDescription
-from control.linalg import solve
+from control.jit import jit
+from control.linalg import matvec, solve
 from control.model import Robot
 from hw.scene import Scene, default_scene
 from hw.sim.config import MEASURED_CHAMBER_MATRIX, PlantConfig, plant_description
@@ -43,6 +44,37 @@ def _plant_actuation(robot: Robot, config: PlantConfig) -> Array:
                 A[1 + 2 * i, 3 * i + k] = -seg.chamber_moment_m3 * MEASURED_CHAMBER_MATRIX[0][k]
                 A[2 + 2 * i, 3 * i + k] = -seg.chamber_moment_m3 * MEASURED_CHAMBER_MATRIX[1][k]
     return A
+
+
+@jit("f8[:](f8[:], f8[:], f8[:], f8, f8)")
+def _valve_step(
+    setpoint: Array, pressure: Array, limits: Array, gain: float, max_dp: float
+) -> Array:
+    """The valves' pressures one step on: first order toward the setpoints (`gain` = dt/τ),
+    each change within ±`max_dp`, each pressure within [0, limit] [Pa]."""
+    out = np.empty(pressure.shape[0])
+    for k in range(pressure.shape[0]):
+        dp = min(max((setpoint[k] - pressure[k]) * gain, -max_dp), max_dp)
+        out[k] = min(max(pressure[k] + dp, 0.0), limits[k])
+    return out
+
+
+@jit("f8[:](f8[:, :], f8[:], f8[:], f8[:], f8[:], f8[:], f8[:])")
+def _joint_forces(
+    A: Array, pressure: Array, K: Array, D: Array, q_k: Array, q_dot: Array, h: Array
+) -> Array:
+    """τ = A p − K q_k − D q̇ − h, with K and D diagonal (as vectors)."""
+    tau = matvec(A, pressure)
+    for k in range(tau.shape[0]):
+        tau[k] -= K[k] * q_k[k] + D[k] * q_dot[k] + h[k]
+    return tau
+
+
+@jit("Tuple((f8[:], f8[:]))(f8[:], f8[:], f8[:], f8)")
+def _euler(q: Array, q_dot: Array, q_ddot: Array, dt: float) -> tuple[Array, Array]:
+    """Semi-implicit Euler: q̇ += dt·q̈, then q += dt·q̇ (new arrays)."""
+    v = q_dot + dt * q_ddot
+    return q + dt * v, v
 
 
 class PccArm:
@@ -141,12 +173,13 @@ class SimPlant:
         depends on dt), which `step` integrates."""
         cfg = self.config
         B, h, J_tip, p_tip = self.arm.forward_terms(q, q_dot)
+        p = np.asarray(pressure_pa, dtype=float)
         if self.arm.implicit:
             dt = cfg.dt_s
             B = B + np.diag(dt * self.D + dt * dt * self.K)
-            tau = self.A @ pressure_pa - self.K * (q + dt * q_dot) - self.D * q_dot - h
+            tau = _joint_forces(self.A, p, self.K, self.D, q + dt * q_dot, q_dot, h)
         else:
-            tau = self.A @ pressure_pa - self.K * q - self.D * q_dot - h
+            tau = _joint_forces(self.A, p, self.K, self.D, q, q_dot, h)
         # PAM elastic force with the lagged actuation mode (eq. 2 with memory).
         pam = self.robot.pam
         p0 = (
@@ -223,18 +256,16 @@ class SimPlant:
         max_dp = cfg.valve_slew_pa_per_s * dt
         pam = self.robot.pam
         for _ in range(n_steps):
-            # np.minimum/np.maximum: np.clip's wrapper costs ~3 µs per call on 8 values.
-            dp = (self.setpoint_pa - self.pressure_pa) * (dt / tau_v)
-            dp = np.minimum(np.maximum(dp, -max_dp), max_dp)
-            self.pressure_pa = np.minimum(np.maximum(self.pressure_pa + dp, 0.0), self.limits_pa)
+            self.pressure_pa = _valve_step(
+                self.setpoint_pa, self.pressure_pa, self.limits_pa, dt / tau_v, max_dp
+            )
             target = pam.contraction_weight(float(self.q_dot[0]))
             if cfg.pam_hysteresis_time_s > 0:
                 self.pam_mode += (target - self.pam_mode) * min(1.0, dt / cfg.pam_hysteresis_time_s)
             else:
                 self.pam_mode = target
             self.q_ddot = self.accelerations(self.q, self.q_dot, self.pressure_pa)
-            self.q_dot = self.q_dot + dt * self.q_ddot
-            self.q = self.q + dt * self.q_dot
+            self.q, self.q_dot = _euler(self.q, self.q_dot, self.q_ddot, dt)
             if self.q[0] < 0.0 or self.q[0] > self._stroke:
                 self.q[0] = min(max(self.q[0], 0.0), self._stroke)
                 self.q_dot[0] = 0.0
