@@ -53,6 +53,9 @@ class Timeline:
     objects: list[dict[str, list[float]]] = field(default_factory=list)
     """Scene objects' positions (mount frame) of each mocap frame, at `frame_t_s`."""
     files: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    """Files given that were deleted before they could be read (e.g. by the retention of a
+    server recording into the same directory)."""
 
     @property
     def duration_s(self) -> float:
@@ -67,26 +70,47 @@ class Timeline:
         return self.objects[i] if i >= 0 else {}
 
 
+_ARM_BODIES = {"mount", "stage", "tip"}
+
+
+def _read_into(
+    path: Path | str,
+    states: list[tuple[int, TelemetryState]],
+    frames: list[tuple[int, dict[str, list[float]]]],
+) -> None:
+    """Append one file's telemetry states (by their t_ns) and its mocap frames' scene objects
+    (by log time); FileNotFoundError, before anything is appended, if it is gone."""
+    for m in read_recording(path, {"telemetry/state", "mocap/frame"}):
+        msg = m.data["msg"]
+        if m.channel == "telemetry/state":
+            states.append((msg["t_ns"], msgspec.convert(msg, TelemetryState)))
+        else:
+            frame = in_mount_frame(msgspec.convert(msg, MocapFrame))
+            objects = {
+                b.name: list(b.position_m)
+                for b in frame.bodies
+                if b.valid and b.name not in _ARM_BODIES and not b.name.startswith("seg")
+            }
+            frames.append((m.log_time_ns, objects))
+
+
 def load_timeline(paths: Sequence[Path | str]) -> Timeline:
-    """Telemetry states and mocap frames of `paths`, in time order (ValueError: none)."""
+    """Telemetry states and mocap frames of `paths`, in time order (ValueError: none). A file
+    deleted after it was listed is skipped and named in `skipped`."""
     states: list[tuple[int, TelemetryState]] = []
     frames: list[tuple[int, dict[str, list[float]]]] = []
-    arm = {"mount", "stage", "tip"}
+    read: list[Path | str] = []
+    skipped: list[str] = []
     for path in paths:
-        for m in read_recording(path, {"telemetry/state", "mocap/frame"}):
-            msg = m.data["msg"]
-            if m.channel == "telemetry/state":
-                states.append((msg["t_ns"], msgspec.convert(msg, TelemetryState)))
-            else:
-                frame = in_mount_frame(msgspec.convert(msg, MocapFrame))
-                objects = {
-                    b.name: list(b.position_m)
-                    for b in frame.bodies
-                    if b.valid and b.name not in arm and not b.name.startswith("seg")
-                }
-                frames.append((m.log_time_ns, objects))
+        try:
+            _read_into(path, states, frames)
+        except FileNotFoundError:  # deleted since it was listed (a server's retention)
+            skipped.append(str(path))
+            continue
+        read.append(path)
     if not states:
-        raise ValueError("no telemetry/state in " + ", ".join(str(p) for p in paths))
+        gone = f" ({len(skipped)} deleted before they were read)" if skipped else ""
+        raise ValueError("no telemetry/state in " + ", ".join(str(p) for p in paths) + gone)
     states.sort(key=lambda s: s[0])
     frames.sort(key=lambda f: f[0])
     t0 = states[0][0]
@@ -96,7 +120,8 @@ def load_timeline(paths: Sequence[Path | str]) -> Timeline:
         states=[s for _, s in states],
         frame_t_s=[(t - t0) * 1e-9 for t, _ in frames],
         objects=[o for _, o in frames],
-        files=[str(p) for p in paths],
+        files=[str(p) for p in read],
+        skipped=skipped,
     )
 
 

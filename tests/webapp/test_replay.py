@@ -18,7 +18,8 @@ from sopra_test_support import ServeProcess, free_port
 
 from control.description import load_description
 from control.model import Robot
-from webapp.core.recording import recording_files
+from hw.messages import TelemetryState
+from webapp.core.recording import Recorder, recording_files
 from webapp.replay import Replay, load_timeline
 
 sys.path.insert(0, str(Path(__file__).parent / "viewer"))
@@ -162,3 +163,31 @@ def test_play_pause_and_speed(helix_recording: list[Path]) -> None:
     print(f"\nplayback rate at 2×: {rates['2']:.2f}, at 0.25×: {rates['0.25']:.3f}")
     assert 1.5 < rates["2"] < 2.1
     assert 0.15 < rates["0.25"] < 0.26
+
+
+def test_a_file_deleted_after_it_was_listed_is_skipped_and_named(tmp_path: Path) -> None:
+    """A server's retention may delete the oldest recording between `sopra replay DIR`'s
+    listing and its read: the timeline comes from the files left, and names the one gone."""
+    rec = Recorder()
+    rec.start(tmp_path)
+    for k in range(3):
+        rec.record(
+            "telemetry/state",
+            TelemetryState(
+                t_ns=k * 10**7,
+                q=[0.0] * 5,
+                q_dot=[0.0] * 5,
+                tip_position_m=[0.0, 0.0, -0.3],
+                target_position_m=[0.0, 0.0, -0.3],
+                tip_error_m=0.0,
+                pressure_pa=[0.0] * 8,
+            ),
+        )
+    rec.close()
+    (kept,) = recording_files(tmp_path)
+    gone = tmp_path / "sopra-20000101T000000.000Z.mcap"  # listed first, deleted since
+    timeline = load_timeline([gone, kept])
+    assert timeline.skipped == [str(gone)] and timeline.files == [str(kept)]
+    assert [s.t_ns for s in timeline.states] == [0, 10**7, 2 * 10**7]
+    with pytest.raises(ValueError, match=r"\(1 deleted before they were read\)"):
+        load_timeline([gone])

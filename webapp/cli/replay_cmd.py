@@ -32,6 +32,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         timeline = load_timeline(files)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if timeline.skipped:
+        stderr(
+            f"skipped {len(timeline.skipped)} file(s) deleted after they were listed "
+            f"(a server's retention?): {', '.join(timeline.skipped)}"
+        )
     replay = Replay(timeline, description, args.host, args.viser_port, channel_names(description))
     replay.start()
     host = "localhost" if args.host in ("127.0.0.1", "0.0.0.0", "::") else args.host
