@@ -69,9 +69,12 @@ class Allocator:
     def allocate(self, tau: Array, pam_zero_force_pa: float) -> Allocation:
         """Pressures for the demand τ (nq,) given the PAMs' zero-force pressure p₀ [Pa]."""
         tau = np.asarray(tau, dtype=float)
+        nq, n = self.A.shape
+        if tau.shape != (nq,):  # the compiled code does not check its indices
+            raise ValueError(f"need a demand of {nq} generalized forces, got shape {tau.shape}")
         # Fresh arrays each call (they leave in the Allocation), made in one numpy call: on
         # the control thread each call into numpy costs more than these few numbers.
-        out = np.zeros(self.A.shape[1] + 2 * len(tau))
+        out = np.zeros(n + 2 * nq)
         cut, saturated = _allocate(
             tau,
             float(pam_zero_force_pa),
@@ -83,7 +86,6 @@ class Allocator:
             self.A,
             out,
         )
-        n, nq = self.A.shape[1], len(tau)
         return Allocation(out[:n], out[n : n + nq], out[n + nq :], saturated, cut)
 
 

@@ -440,6 +440,6 @@ class MalformedLog:
 
 def as_floats(values: Sequence[float] | NDArray[Any]) -> list[float]:
     """Plain Python floats of a sequence (e.g. a numpy array) for a message field."""
-    if isinstance(values, np.ndarray) and values.dtype.kind == "f":
+    if isinstance(values, np.ndarray) and values.ndim == 1 and values.dtype.kind == "f":
         return values.tolist()  # type: ignore[no-any-return]  # a float array's are floats
     return [float(v) for v in values]

@@ -66,7 +66,7 @@ def _joint_forces(
     """τ = A p − K q_k − D q̇ − h, with K and D diagonal (as vectors)."""
     tau = matvec(A, pressure)
     for k in range(tau.shape[0]):
-        tau[k] -= K[k] * q_k[k] + D[k] * q_dot[k] + h[k]
+        tau[k] = tau[k] - K[k] * q_k[k] - D[k] * q_dot[k] - h[k]
     return tau
 
 

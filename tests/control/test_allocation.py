@@ -279,3 +279,12 @@ def test_constructor_rejects_actuators_that_cannot_work(robot: Robot) -> None:
     B[0, PAM] = -B[0, PAM]
     with pytest.raises(ValueError, match="piston"):
         Allocator(B, robot.pressure_limits_pa)
+
+
+def test_a_demand_of_the_wrong_length_is_refused(robot: Robot) -> None:
+    """The compiled allocation does not check its indices: a demand that is not (nq,) is
+    refused before it runs."""
+    alloc = Allocator(robot.A, robot.pressure_limits_pa)
+    for tau in (np.zeros(robot.nq - 1), np.zeros(robot.nq + 1), np.zeros((robot.nq, 1))):
+        with pytest.raises(ValueError, match="generalized forces"):
+            alloc.allocate(tau, 0.0)

@@ -15,6 +15,7 @@ from control.controller import (
     Controller,
     Gains,
     Reference,
+    _integrate,
     inverse3,
     smallest_eigenvalue_sym3,
 )
@@ -288,3 +289,13 @@ def test_step_takes_lists_and_integer_arrays(robot: Robot) -> None:
         q.tolist(), [0, 0, 0, 0, 0], Reference(target, [0, 0, 0], [0, 0, 0]), 0.005
     )
     np.testing.assert_array_equal(as_lists.pressure_pa, as_arrays.pressure_pa)
+
+
+def test_compiled_integral_clamp_equals_numpy() -> None:
+    """∫e += e·dt in place, clamped to ±limit per entry, as np.minimum(np.maximum(…)) does."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        integral, err = rng.normal(0, 0.05, 3), rng.normal(0, 20.0, 3)
+        want = np.minimum(np.maximum(integral + err * 0.005, -0.05), 0.05)
+        _integrate(integral, err, 0.005, 0.05)
+        np.testing.assert_array_equal(integral, want)

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 import msgspec
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -243,8 +244,17 @@ def test_encode_rejects_unencodable_data() -> None:
 
 
 def test_as_floats_converts_sequences() -> None:
-    """as_floats gives plain Python floats."""
+    """as_floats gives plain Python floats, of sequences and of 1-D arrays of any dtype; an
+    array of arrays is refused as before."""
     assert as_floats((1, 2.5)) == [1.0, 2.5]
+    for values in (np.array([1.0, 2.5, math.nan]), np.array([1, 2], dtype=np.int64)):
+        out = as_floats(values)
+        assert all(type(v) is float for v in out)
+        assert out[:2] == values[:2].tolist()
+    assert math.isnan(as_floats(np.array([math.nan]))[0])
+    assert as_floats(np.array([1.5], dtype=np.float32)) == [1.5]
+    with pytest.raises(TypeError):
+        as_floats(np.zeros((2, 3)))
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)

@@ -15,7 +15,7 @@ from control.description import RobotDescription
 from control.model import Robot
 from hw.scene import GRASP_RADIUS_M, Scene, default_scene
 from hw.sim.config import PlantConfig
-from hw.sim.plant import SimPlant
+from hw.sim.plant import SimPlant, _euler, _joint_forces, _valve_step
 
 NQ, NC = 5, 8
 PISTON, PAM = 6, 7
@@ -399,3 +399,32 @@ def test_lowered_stage_does_not_push_the_tip_far_into_the_table(
     peak, final = max(depth), depth[-1]
     assert final > 0.0, "the tip should rest on the table (the stroke reaches below it)"
     assert peak < 0.005, f"tip {peak * 1e3:.1f} mm below the table (at rest {final * 1e3:.1f} mm)"
+
+
+def test_compiled_plant_terms_equal_the_numpy_expressions() -> None:
+    """The valve step (first order, slew, limits), τ = A p − K q − D q̇ − h and the Euler
+    update, compiled, give what their numpy expressions give, NaN included."""
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        setpoint = rng.uniform(-5e4, 4e5, 8)
+        pressure = rng.uniform(-1e4, 3.5e5, 8)
+        limits = rng.uniform(1e5, 3e5, 8)
+        if rng.random() < 0.2:
+            setpoint[rng.integers(8)] = math.nan
+        gain, max_dp = 0.2, rng.uniform(10.0, 5e4)
+        dp = np.minimum(np.maximum((setpoint - pressure) * gain, -max_dp), max_dp)
+        want = np.minimum(np.maximum(pressure + dp, 0.0), limits)
+        np.testing.assert_array_equal(_valve_step(setpoint, pressure, limits, gain, max_dp), want)
+        A = rng.normal(size=(5, 8))
+        K, D, q, q_dot, h = (rng.normal(size=5) for _ in range(5))
+        p = rng.uniform(0, 3e5, 8)
+        np.testing.assert_allclose(
+            _joint_forces(A, p, K, D, q, q_dot, h),
+            A @ p - K * q - D * q_dot - h,
+            rtol=1e-12,
+            atol=1e-9,
+        )
+        q_ddot, dt = rng.normal(size=5), 1e-3
+        new_q, new_v = _euler(q, q_dot, q_ddot, dt)
+        np.testing.assert_array_equal(new_v, q_dot + dt * q_ddot)
+        np.testing.assert_array_equal(new_q, q + dt * (q_dot + dt * q_ddot))
