@@ -115,9 +115,8 @@ class ControlLoop:
         self.estop = False
         self.mode = "safe"
         self.faults: list[str] = []
-        self.target_m: Array | None = None
-        self._hold: tuple[Array, Reference] | None = None
-        """The reference that holds `target_m`, made once for the target it was made for."""
+        self._hold: Reference | None = None
+        """The reference that holds the target (`target_m`), made when the target is set."""
         self._vent = np.zeros(controller.robot.n_channels)
         self._vent.setflags(write=False)
         self._trajectory: tuple[Trajectory, int] | None = None
@@ -164,7 +163,7 @@ class ControlLoop:
     def set_target(self, position_m: Array) -> None:
         """Hold the tip at a point (replaces any trajectory)."""
         with self.lock:
-            self.target_m = np.asarray(position_m, dtype=float).copy()
+            self._hold = Reference.hold(position_m)
             self._trajectory = None
             self.controller.reset()
 
@@ -172,8 +171,14 @@ class ControlLoop:
         """Follow a trajectory from now; afterwards hold its end point."""
         with self.lock:
             self._trajectory = (trajectory, self.clock_ns())
-            self.target_m = trajectory.sample(trajectory.duration_s).position_m
+            self._hold = Reference.hold(trajectory.sample(trajectory.duration_s).position_m)
             self.controller.reset()
+
+    @property
+    def target_m(self) -> Array | None:
+        """The point the tip holds, or will hold when the trajectory ends [m]; None before
+        the first estimate."""
+        return None if self._hold is None else self._hold.position_m
 
     @property
     def active_trajectory(self) -> Trajectory | None:
@@ -193,12 +198,7 @@ class ControlLoop:
             if t_s < traj.duration_s:
                 return traj.sample(t_s)
             self._trajectory = None  # ended: hold its end point (target_m), mode "holding"
-        target = self.target_m
-        if target is None:
-            return None
-        if self._hold is None or self._hold[0] is not target:
-            self._hold = (target, Reference.hold(target))
-        return self._hold[1]
+        return self._hold
 
     def stop(self) -> None:
         """End `run()` after its current tick; safe to call from any thread."""
@@ -388,7 +388,7 @@ class ControlLoop:
             ref = self.reference(now_ns)
             if ref is None:
                 self.set_target(est.p_world_tip)  # first estimate: hold where we are
-                ref = Reference.hold(est.p_world_tip)
+                ref = self._hold
             out = self.controller.step(
                 est.q, est.q_dot, ref, 1.0 / self.rate_hz, p_world_tip=est.p_world_tip
             )
