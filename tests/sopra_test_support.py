@@ -22,6 +22,7 @@ from typing import Any, TypeVar
 import uvicorn
 
 from control.description import load_description
+from hw.messages import TelemetryState
 from webapp.api.app import close_streams, create_app
 from webapp.core.runtime import Runtime, ServeSettings
 from webapp.core.task_runner import TaskRunner
@@ -30,6 +31,20 @@ REPO = Path(__file__).resolve().parents[1]
 BRIDGE_SIM = [sys.executable, "-m", "webapp.cli", "bridge", "sim"]
 """`sopra bridge sim`, run by the test's own interpreter (the venv's)."""
 T = TypeVar("T")
+
+
+def resting_state(t_ns: int, **fields: Any) -> TelemetryState:
+    """The telemetry state of the default arm (5 coordinates, 8 channels) at rest on its
+    target below the mount, vented; `fields` replace any of its fields."""
+    rest: dict[str, Any] = {
+        "q": [0.0] * 5,
+        "q_dot": [0.0] * 5,
+        "tip_position_m": [0.0, 0.0, -0.3],
+        "target_position_m": [0.0, 0.0, -0.3],
+        "tip_error_m": 0.0,
+        "pressure_pa": [0.0] * 8,
+    }
+    return TelemetryState(t_ns=t_ns, **{**rest, **fields})
 
 
 def free_port() -> int:

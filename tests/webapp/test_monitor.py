@@ -10,9 +10,10 @@ import sys
 import time
 from pathlib import Path
 
+from sopra_test_support import resting_state
+
 from hw.keys import Keys
 from hw.link import Link
-from hw.messages import TelemetryState
 from hw.session import ZenohSettings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -70,18 +71,7 @@ def test_monitor_reports_rates_of_bridge_and_server() -> None:
             # loaded machine, and its 3 s window starts after that.
             t0 = time.monotonic()
             while time.monotonic() - t0 < 90:  # under the 120 s cap
-                link.publish_telemetry(
-                    TelemetryState(
-                        t_ns=time.time_ns(),
-                        q=[0.0] * 5,
-                        q_dot=[0.0] * 5,
-                        tip_position_m=[0.0, 0.0, -0.3],
-                        target_position_m=[0.0, 0.0, -0.3],
-                        tip_error_m=0.0,
-                        pressure_pa=[0.0] * 8,
-                        mode="holding",
-                    )
-                )
+                link.publish_telemetry(resting_state(time.time_ns(), mode="holding"))
                 await asyncio.sleep(0.02)
                 if monitor.returncode is not None:
                     break

@@ -14,11 +14,10 @@ import httpx
 import numpy as np
 import pytest
 import viser._messages as vm
-from sopra_test_support import ServeProcess, free_port
+from sopra_test_support import ServeProcess, free_port, resting_state
 
 from control.description import load_description
 from control.model import Robot
-from hw.messages import TelemetryState
 from webapp.core.recording import Recorder, recording_files
 from webapp.replay import Replay, load_timeline
 
@@ -171,18 +170,7 @@ def test_a_file_deleted_after_it_was_listed_is_skipped_and_named(tmp_path: Path)
     rec = Recorder()
     rec.start(tmp_path)
     for k in range(3):
-        rec.record(
-            "telemetry/state",
-            TelemetryState(
-                t_ns=k * 10**7,
-                q=[0.0] * 5,
-                q_dot=[0.0] * 5,
-                tip_position_m=[0.0, 0.0, -0.3],
-                target_position_m=[0.0, 0.0, -0.3],
-                tip_error_m=0.0,
-                pressure_pa=[0.0] * 8,
-            ),
-        )
+        rec.record("telemetry/state", resting_state(k * 10**7))
     rec.close()
     (kept,) = recording_files(tmp_path)
     gone = tmp_path / "sopra-20000101T000000.000Z.mcap"  # listed first, deleted since

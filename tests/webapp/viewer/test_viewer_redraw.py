@@ -11,6 +11,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import viser
+from sopra_test_support import resting_state
 from viewer_live_system import free_port
 
 from control.description import load_description
@@ -113,17 +114,7 @@ def test_one_euro_filter_smooths_at_rest_and_follows_motion() -> None:
 
 
 def telemetry(q: np.ndarray, t_s: float, closed: bool = False) -> TelemetryState:
-    return TelemetryState(
-        t_ns=int(t_s * 1e9),
-        q=list(q),
-        q_dot=[0.0] * 5,
-        tip_position_m=[0.0, 0.0, -0.3],
-        target_position_m=[0.0, 0.0, -0.3],
-        tip_error_m=0.0,
-        pressure_pa=[0.0] * 8,
-        mode="holding",
-        gripper_closed=closed,
-    )
+    return resting_state(int(t_s * 1e9), q=list(q), mode="holding", gripper_closed=closed)
 
 
 def offers(path: np.ndarray, rate_hz: float = DEFAULT_RATE_HZ, seed: int = 1) -> list[bool]:
