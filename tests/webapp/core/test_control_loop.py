@@ -38,8 +38,10 @@ from hw.messages import (
     decode_valve_command,
 )
 from hw.session import ZenohSettings, open_session
+from hw.sim.bridge import WATCHDOG_FAULT
 from webapp.core.control_loop import (
     STEP_FAILED,
+    VALVE_BRIDGE_SAYS,
     VALVE_BRIDGE_SILENT,
     VALVE_STATE_SILENT_S,
     ControlLoop,
@@ -283,12 +285,16 @@ def test_commands_have_consecutive_seq_and_stats_are_real(
             assert summary["scheduling"].startswith("SCHED_OTHER (SCHED_FIFO refused")
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
         assert modes == ["safe", "holding"], modes
-        # Before the first estimate: safe, saying why (and which bridge has not appeared yet).
+        # Before the first estimate: safe, saying why (and which bridge has not appeared yet,
+        # or that the bridge that has is vented until its first command, as it starts).
         assert safe_cmds and all(s.faults[0] == "no mocap estimate" for s in safe_cmds)
-        assert all(
-            set(s.faults[1:]) <= {"valve bridge not connected", "mocap bridge not connected"}
-            for s in safe_cmds
-        )
+        allowed = {
+            "valve bridge not connected",
+            "mocap bridge not connected",
+            VALVE_BRIDGE_SAYS + WATCHDOG_FAULT,
+        }
+        extra = [s.faults[1:] for s in safe_cmds if not set(s.faults[1:]) <= allowed]
+        assert not extra, extra
         first_safe_seqs = {s.seq for s in safe_cmds}
         vented = [c for c, _ in received if c.seq in first_safe_seqs]
         assert vented and all(p == 0.0 for c in vented for p in c.pressure_pa)
