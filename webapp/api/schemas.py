@@ -170,6 +170,9 @@ class LoopTimingPublic(BaseModel):
     """How many steps the percentiles cover (fewer than asked while the window is short)."""
     compute_us: dict[str, float | None]
     """p50, p99, max of each step's compute [µs]."""
+    step_us: dict[str, float | None]
+    """p50, p99, max of the estimate + controller step inside it [µs], over the steps that
+    took a fresh frame and ran the controller (what `sopra bench` times in isolation)."""
     lateness_us: dict[str, float | None]
     """p50, p99, max of each step's start after its tick [µs]."""
 

@@ -8,8 +8,9 @@ machine's floor (a bare process ticking at the loop's rate and priority over the
 window), the loop's compute p50 beside an isolated control step measured in the same run
 (back to back; alone at the loop's rate and priority; and alone at that rate busy-waiting
 between steps: on a VM a step a period after the last costs 2–4× a warm one whether the CPU
-slept or spun meanwhile, a floor the served process cannot remove), stale-mocap holds per minute,
-and the frames and bytes the viewer client received.
+slept or spun meanwhile, a floor the served process cannot remove) and, inside that
+compute, the served estimate + controller step (the isolated step's work) beside it,
+stale-mocap holds per minute, and the frames and bytes the viewer client received.
 """
 
 from __future__ import annotations
@@ -63,6 +64,9 @@ class ServedPhase:
     """The loop's step compute p50 over the phase's own steps [µs]."""
     compute_steps: int
     """The steps that figure covers (`PHASE_STEPS_COVERED` of the phase's ticks)."""
+    step_p50_us: float | None
+    """Inside that compute, the estimate + controller step p50 [µs]: the work the isolated
+    step times, over the covered steps that took a fresh frame (None if none did)."""
     stale_holds_per_min: float
     viewer_frames_per_s: float
     viewer_kbytes_per_s: float
@@ -104,10 +108,22 @@ class ServedBench:
                 f"({p.misses} of {p.steps}), floor {p.floor_fraction:.2%}; compute p50 "
                 f"{p.compute_p50_us:.0f} µs (×{p.compute_p50_us / self.isolated_step_p50_us:.2f} "
                 f"the isolated step, ×{p.compute_p50_us / self.paced_step_p50_us:.2f} the paced "
-                f"one); stale holds {p.stale_holds_per_min:.1f}/min; viewer "
+                f"one), of which estimate + controller step {_step_share(p, self)}; "
+                f"stale holds {p.stale_holds_per_min:.1f}/min; viewer "
                 f"{p.viewer_frames_per_s:.0f} frames/s, {p.viewer_kbytes_per_s:.0f} kB/s"
             )
         return "\n".join(lines)
+
+
+def _step_share(phase: ServedPhase, bench: ServedBench) -> str:
+    """The served step beside the same step measured alone, for the report."""
+    if phase.step_p50_us is None:
+        return "not measured (no fresh frame)"
+    step = phase.step_p50_us
+    return (
+        f"{step:.0f} µs (×{step / bench.isolated_step_p50_us:.2f} back to back, "
+        f"×{step / bench.paced_step_p50_us:.2f} paced)"
+    )
 
 
 async def _phase(
@@ -158,6 +174,7 @@ async def _phase(
         floor_fraction=floor_fraction,
         compute_p50_us=float(timing["compute_us"]["p50"]),
         compute_steps=int(timing["steps_run"]),
+        step_p50_us=timing["step_us"]["p50"],
         stale_holds_per_min=60.0 * (after["stale_holds"] - before["stale_holds"]) / elapsed,
         viewer_frames_per_s=len(received) / elapsed,
         viewer_kbytes_per_s=sum(received) / elapsed / 1e3,

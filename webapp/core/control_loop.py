@@ -357,12 +357,14 @@ class ControlLoop:
 
     def step(self, now_ns: int) -> None:
         """One control period."""
+        began_ns = self.clock_ns()
         fresh = self._take_frame(now_ns)
         est = self.estimator.estimate
         age = self.frame_age_s(now_ns)
         pressure: Array | list[float] = self._vent
         faults: list[str] = []
         ran = False
+        step_us = math.nan
         if (
             est is not None
             and age is not None
@@ -392,12 +394,15 @@ class ControlLoop:
             out = self.controller.step(
                 est.q, est.q_dot, ref, 1.0 / self.rate_hz, p_world_tip=est.p_world_tip
             )
+            if fresh:  # the work the isolated step times: estimate + controller
+                step_us = (self.clock_ns() - began_ns) / 1e3
             self.last_output = out
             pressure = out.pressure_pa
             ran = True
             mode = "running" if self._trajectory is not None else "holding"
             if out.unreachable:
                 faults.append("target unreachable: holding")
+        self.stats.step_us.append(step_us)
         self._holding = bool(faults) and faults[0].endswith("holding pressures")
         faults += self.missing_bridges()
         faults += self.valve_bridge_fault(now_ns)

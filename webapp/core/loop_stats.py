@@ -31,6 +31,11 @@ class LoopStats:
     def reset(self) -> None:
         """Forget the timings and counters (measure from now)."""
         self.compute_us: deque[float] = deque(maxlen=self.window)
+        self.step_us: deque[float] = deque(maxlen=self.window)
+        """Per step run, the part of `compute_us` that `sopra bench` times as the isolated
+        control step, estimate + controller step [µs]; NaN for a step that did not take a
+        fresh frame and run the controller. The rest of a tick is the wire in and out,
+        faults and telemetry."""
         self.lateness_us: deque[float] = deque(maxlen=self.window)
         self.latency_us: deque[float] = deque(maxlen=self.window)
         self.steps = 0
@@ -56,7 +61,7 @@ class LoopStats:
         out.scheduling, out.link_scheduling = self.scheduling, self.link_scheduling
         out.steps, out.misses, out.step_errors = self.steps, self.misses, self.step_errors
         out.stale_holds = self.stale_holds
-        for name in ("compute_us", "lateness_us", "latency_us", "miss_events"):
+        for name in ("compute_us", "step_us", "lateness_us", "latency_us", "miss_events"):
             getattr(out, name).extend(getattr(self, name))
         return out
 
@@ -64,15 +69,18 @@ class LoopStats:
         """Compute and start-lateness percentiles [µs] of the last `last` steps run (fewer
         while the window holds fewer): a phase's own figures, where `summary` gives the
         whole window's. Each step run has one sample of each (mocap → command has one only
-        per fresh frame, so it is not here)."""
+        per fresh frame, so it is not here); `step_us` has the steps among them that took a
+        fresh frame and ran the controller."""
         if last < 1:
             raise ValueError(f"last must be at least 1 step, got {last}")
         last = min(last, self.window)  # any int may come from a query string
         compute = _newest(self.compute_us, last)
         lateness = _newest(self.lateness_us, last)
+        step = _newest(self.step_us, last)
         return {
             "steps_run": len(compute),
             "compute_us": _percentiles(compute),
+            "step_us": _percentiles(step),
             "lateness_us": _percentiles(lateness),
         }
 
@@ -86,6 +94,7 @@ class LoopStats:
             "stale_holds": self.stale_holds,
             "deadline_miss_fraction": self.misses / self.steps if self.steps else 0.0,
             "compute_us": _percentiles(self.compute_us),
+            "step_us": _percentiles(self.step_us),
             "lateness_us": _percentiles(self.lateness_us),
             "mocap_to_command_us": _percentiles(self.latency_us),
         }
@@ -112,8 +121,9 @@ NEWEST_ATTEMPTS = 3
 
 
 def _percentiles(values: Iterable[float]) -> dict[str, float | None]:
-    """p50, p99 and max of `values` (None each when there are none)."""
+    """p50, p99 and max of the finite `values` (None each when there are none)."""
     arr = np.fromiter(values, float)
+    arr = arr[np.isfinite(arr)]
     if not arr.size:
         return {"p50": None, "p99": None, "max": None}
     return {

@@ -72,7 +72,7 @@ def test_loop_timing_gives_the_newest_steps_percentiles(http: httpx.Client) -> N
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["steps_run"] == 50
-    for key in ("compute_us", "lateness_us"):
+    for key in ("compute_us", "step_us", "lateness_us"):
         p = body[key]
         assert 0 < p["p50"] <= p["p99"] <= p["max"], body
     whole = http.get("/api/loop/timing", params={"last": 10**30}).json()

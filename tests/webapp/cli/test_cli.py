@@ -178,6 +178,8 @@ def test_bench_json_is_one_document_with_the_figures() -> None:
         assert served[phase]["steps"] > 0 and 0 <= served[phase]["server_cpu_pct"] <= 200
         # Compute of the phase's own steps: fewer than its ticks, most of them.
         assert served[phase]["compute_p50_us"] > 0
+        # The step inside it: the arm holds on fresh frames, so it is measured.
+        assert served[phase]["step_p50_us"] > 0
         phase_ticks = served[phase]["steps"]
         assert 0.5 * phase_ticks < served[phase]["compute_steps"] < phase_ticks
     assert served["one_viewer"]["viewer_frames_per_s"] > 0

@@ -3,6 +3,7 @@ mocap, the safe latch, re-arm, valve-bridge loss, the tick rule, errors in a ste
 
 from __future__ import annotations
 
+import math
 import sys
 import threading
 from collections import deque
@@ -326,6 +327,32 @@ def test_mocap_to_command_latency_counts_each_fresh_frame_once(stepper: Stepper)
     assert latency[-1] == pytest.approx(1200.0)
 
 
+def test_the_step_time_covers_estimate_and_controller_of_fresh_frames_only(
+    stepper: Stepper,
+) -> None:
+    """`step_us`, one sample per step: the time from the step's start to the controller's
+    end on a fresh frame (what `sopra bench` times as the isolated step), NaN where no fresh
+    frame was taken or the controller did not run; the percentiles leave the NaNs out."""
+    spy = stepper.loop.controller.step
+
+    def slow_controller(*args: object, **kw: object) -> object:
+        stepper.now_ns += 70_000  # the controller "takes" 70 µs of the fake clock
+        return spy(*args, **kw)  # type: ignore[operator]
+
+    stepper.loop.controller.step = slow_controller  # type: ignore[method-assign]
+    step_us = stepper.loop.stats.step_us
+    n = len(step_us)
+    stepper.tick()  # fresh
+    stepper.tick(frame=False)  # the controller runs on the last frame: not the isolated step
+    stepper.tick(repeat=True)  # the same seq again: not fresh either
+    assert list(step_us)[n:][0] == pytest.approx(70.0)
+    assert [math.isnan(v) for v in list(step_us)[n:]] == [False, True, True]
+    stepper.tick(frame=False, n=4)  # stale: the pressures held, no controller
+    assert stepper.loop.faults[0].endswith("holding pressures")
+    assert all(math.isnan(v) for v in list(step_us)[-4:])
+    assert stepper.loop.stats.timing(7)["step_us"]["p50"] == pytest.approx(70.0)
+
+
 def test_next_tick_after_counts_the_late_step_and_each_tick_it_ran_over() -> None:
     period = 2_000_000
     assert next_tick_after(0, 1_999_999, period) == (2_000_000, 0)
@@ -355,14 +382,19 @@ def test_loop_stats_timing_covers_the_newest_steps_only() -> None:
     assert stats.timing(10) == {
         "steps_run": 0,
         "compute_us": {"p50": None, "p99": None, "max": None},
+        "step_us": {"p50": None, "p99": None, "max": None},
         "lateness_us": {"p50": None, "p99": None, "max": None},
     }
     for k in range(150):  # 50 fall out of the window; then a slower phase of 20 steps
         stats.compute_us.append(1000.0 if k >= 130 else 100.0)
+        # a step sample on every other step (the others had no fresh frame): NaN
+        stats.step_us.append(math.nan if k % 2 else (600.0 if k >= 130 else 60.0))
         stats.lateness_us.append(float(k))
     phase = stats.timing(20)
     assert phase["steps_run"] == 20
     assert phase["compute_us"] == {"p50": 1000.0, "p99": 1000.0, "max": 1000.0}
+    assert phase["step_us"] == {"p50": 600.0, "p99": 600.0, "max": 600.0}
+    assert stats.timing(1)["step_us"]["p50"] is None  # the newest step had none
     assert phase["lateness_us"]["p50"] == pytest.approx(139.5)
     assert stats.summary()["compute_us"]["p50"] == 100.0  # the window's: mostly before it
     whole = stats.timing(10**30)  # beyond any index: a query string may carry it
