@@ -32,6 +32,7 @@ import itertools
 import json
 import logging
 import os
+import re
 import struct
 import threading
 import time
@@ -458,5 +459,18 @@ def read_recording(path: Path | str, channels: set[str] | None = None) -> Iterat
 
 
 def recording_files(directory: Path | str) -> list[Path]:
-    """The MCAP files in `directory`, oldest first."""
-    return sorted(Path(directory).glob("sopra-*.mcap"))
+    """The MCAP files in `directory`, oldest first: by start stamp, and files opened in the
+    same millisecond (`…Z.mcap`, then `…Z-1.mcap`, `…Z-2.mcap`, …) in the order they were
+    opened, which their names alone would not give ('-' sorts before '.')."""
+    return sorted(Path(directory).glob("sopra-*.mcap"), key=_opened_order)
+
+
+_SAME_MS_SUFFIX = re.compile(r"^(?P<stem>sopra-.*Z)(?:-(?P<n>\d+))?\.mcap$")
+
+
+def _opened_order(path: Path) -> tuple[str, int]:
+    """Sort key of a recording's name (`Recorder._open_next` names them)."""
+    m = _SAME_MS_SUFFIX.match(path.name)
+    if m is None:  # not named by a recorder: by name, among the others
+        return (path.name, 0)
+    return (m["stem"], int(m["n"] or 0))

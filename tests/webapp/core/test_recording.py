@@ -216,6 +216,26 @@ def test_rotation_keeps_seq_across_files(tmp_path: Path) -> None:
             assert make_reader(stream).get_summary() is not None  # finished properly
 
 
+def test_files_opened_in_one_millisecond_are_listed_in_the_order_opened(
+    tmp_path: Path,
+) -> None:
+    """A recorder that opens a second file in the same millisecond names it `…Z-1.mcap`,
+    then `…Z-2.mcap`: listed (and so pruned and replayed) after `…Z.mcap`, and `-10` after
+    `-2`, though by name alone '-' sorts before '.'; a name no recorder gives goes among
+    the others by name."""
+    opened = [
+        "sopra-20261224T101500.120Z.mcap",
+        "sopra-20261224T101500.120Z-1.mcap",
+        "sopra-20261224T101500.120Z-2.mcap",
+        "sopra-20261224T101500.120Z-10.mcap",
+        "sopra-20261224T101500.121Z.mcap",
+        "sopra-20261224T101600.000Z.mcap",
+    ]
+    for name in [*reversed(opened), "sopra-copy.mcap", "notes.txt"]:
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in recording_files(tmp_path)] == [*opened, "sopra-copy.mcap"]
+
+
 def test_idle_and_unknown_channel() -> None:
     """record() before start is a no-op; an unknown channel is a KeyError."""
     rec = Recorder()
