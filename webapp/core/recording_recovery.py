@@ -169,8 +169,9 @@ def _copy_records(path: Path, tmp: Path) -> int:
 
 def recover_directory(directory: Path | str) -> list[Recovery | tuple[Path, str]]:
     """Recover every unfinished `sopra-*.mcap` in `directory`, oldest first: a `Recovery`
-    each, or (path, why not) for a file that could not be (it is left as it was). Leftovers
-    of a recovery that was itself cut short are removed (their original is intact)."""
+    each, or (path, why not) for a file that could not be (it is left as it was); a file
+    gone since the listing is passed over. Leftovers of a recovery that was itself cut short
+    are removed (their original is intact)."""
     directory = Path(directory)
     if not directory.is_dir():
         return []
@@ -191,6 +192,8 @@ def recover_directory(directory: Path | str) -> list[Recovery | tuple[Path, str]
                 out.append(recover(path))
         except RecordingBusyError:
             continue  # a running process writes it
+        except FileNotFoundError:
+            continue  # gone since the listing (another server's retention): nothing to do
         except Exception as exc:  # one bad file must not stop the others, nor sopra serve
             out.append((path, f"{type(exc).__name__}: {exc}"))
     return out

@@ -156,6 +156,18 @@ def test_an_empty_file_and_a_cut_recovery_are_handled(tmp_path: Path) -> None:
     assert seeking_count(original) == sum(1 for _ in read_recording_bytes(before, tmp_path))
 
 
+def test_a_file_gone_since_the_listing_is_passed_over(tmp_path: Path) -> None:
+    """A file listed and then deleted (another server's retention in a shared directory)
+    is nothing to recover and no failure: it stands here as a link to a file that is not
+    there, which the listing shows and opening cannot find; the other files are recovered."""
+    (cut,) = crashed_recording(tmp_path / "cut", 0.5)
+    cut = cut.rename(tmp_path / cut.name)
+    (tmp_path / "sopra-20260101T000000.000Z.mcap").symlink_to(tmp_path / "deleted.mcap")
+    done = recover_directory(tmp_path)
+    assert [d.path for d in done if isinstance(d, Recovery)] == [cut]
+    assert [d for d in done if not isinstance(d, Recovery)] == []
+
+
 def read_recording_bytes(data: bytes, tmp: Path) -> list[object]:
     copy = tmp / "copy.bin"
     copy.write_bytes(data)
