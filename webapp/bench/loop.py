@@ -151,7 +151,18 @@ def bare_ticks(
     `ControlLoop` counts them (woke after the next tick was due, skipped ticks included).
     `ready()` is called just before the first tick. `miss_events`: (wake-up time [ns,
     monotonic], ticks missed there) of each late wake-up."""
-    scheduling = raise_thread_priority()[0] if realtime else NOT_ASKED
+    scheduling, restore = raise_thread_priority() if realtime else (NOT_ASKED, lambda: None)
+    try:
+        return _ticks_alone(rate_hz, seconds, scheduling, ready)
+    finally:
+        # Only the ticks at the loop's priority: the rest (reporting, the interpreter's exit
+        # in a floor process) would starve whatever runs below it on that CPU for tens of ms.
+        restore()
+
+
+def _ticks_alone(
+    rate_hz: float, seconds: float, scheduling: str, ready: Callable[[], None]
+) -> dict[str, Any]:
     ready()
     period = round(1e9 / rate_hz)
     clock = time.monotonic_ns

@@ -3,6 +3,8 @@ control step paced by a sleep or by a busy wait."""
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 
 import pytest
@@ -33,6 +35,29 @@ def test_bare_ticks_ticks_at_the_rate_and_reports_its_misses() -> None:
     assert all(ticks >= 1 for _, ticks in events)
     assert result["scheduling"].startswith("SCHED_OTHER")
     assert result["worst_lateness_us"] >= 0.0
+
+
+def test_bare_ticks_at_the_loop_s_priority_only_while_ticking() -> None:
+    """Real-time, the floor ticks under SCHED_FIFO (when permitted) and is back to normal
+    scheduling when it returns: a floor process that ended at the loop's priority starved
+    what ran below it on its CPU for tens of ms (it held the arm once per bench phase)."""
+    seen: list[int] = []
+
+    def body() -> dict[str, object]:
+        ready = lambda: seen.append(os.sched_getscheduler(0))  # noqa: E731
+        result = bare_ticks(200.0, 0.1, realtime=True, ready=ready)
+        seen.append(os.sched_getscheduler(0))
+        return result
+
+    out: list[dict[str, object]] = []
+    worker = threading.Thread(target=lambda: out.append(body()))
+    worker.start()
+    worker.join(10)
+    (result,) = out
+    ticking, after = seen
+    if str(result["scheduling"]).startswith("SCHED_FIFO"):
+        assert ticking & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+    assert after == os.SCHED_OTHER
 
 
 def test_covered_fraction_merges_overlapping_windows() -> None:
