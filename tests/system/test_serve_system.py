@@ -290,3 +290,38 @@ def test_a_simulator_that_dies_is_started_again_and_the_arm_stays_vented_until_r
     finally:
         client.close()
         served.stop()
+
+
+def _cpus(tid_path: str) -> set[int]:
+    return os.sched_getaffinity(int(tid_path.rsplit("/", 1)[-1]))
+
+
+@pytest.mark.skipif(
+    len(os.sched_getaffinity(0)) < 2 or not os.access("/dev/cpu_dma_latency", os.W_OK),
+    reason="--isolate-cpu needs two CPUs and root",
+)
+@pytest.mark.timeout(300)
+def test_isolate_cpu_gives_the_loop_a_cpu_of_its_own(tmp_path: Path) -> None:
+    """`sopra serve --isolate-cpu N`: the control thread runs on CPU N alone and says so in
+    `GET /api/state`; every other thread of the server, and its simulator, keeps off N; the
+    arm is held as without it."""
+    cpu = max(os.sched_getaffinity(0))
+    others = os.sched_getaffinity(0) - {cpu}
+    served = ServeProcess(
+        tmp_path / "data", "isolatetest", tmp_path / "serve.log", "--isolate-cpu", str(cpu)
+    )
+    try:
+        served.wait_live()
+        loop = httpx.get(f"{served.api}/api/state", timeout=10).json()["loop"]
+        assert loop["scheduling"].endswith(f"on CPU {cpu} alone, idle CPUs kept polling"), loop
+        assert f"the control loop runs on CPU {cpu} alone" in served.output()
+        tasks = [
+            f"/proc/{served.proc.pid}/task/{t}" for t in os.listdir(f"/proc/{served.proc.pid}/task")
+        ]
+        masks = {t: _cpus(t) for t in tasks}
+        assert sorted(masks.values(), key=len).count({cpu}) == 1, masks  # the control thread
+        assert all(m == others for m in masks.values() if m != {cpu}), masks
+        (sim,) = _children(served.proc.pid)
+        assert all(_cpus(t) == others for t in os.listdir(f"/proc/{sim}/task")), sim
+    finally:
+        served.stop()

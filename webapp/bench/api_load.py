@@ -282,10 +282,11 @@ async def _phases(
 
 @contextlib.contextmanager
 def served(
-    robot: str, rate_hz: float | None = None, realtime: bool = True
+    robot: str, rate_hz: float | None = None, realtime: bool = True, extra: tuple[str, ...] = ()
 ) -> Iterator[tuple[int, int, int, dict[str, float]]]:
-    """`sopra serve` (simulated plant) on free ports, ready (arm held, workspace computed):
-    yields (pid, API port, viewer port, start-up times of `_wait_live`); SIGTERM afterwards."""
+    """`sopra serve` (simulated plant, and the arguments `extra`) on free ports, ready (arm
+    held, workspace computed): yields (pid, API port, viewer port, start-up times of
+    `_wait_live`); SIGTERM afterwards."""
     api_port, viser_port, zenoh_port = free_port(), free_port(), free_port()
     cmd = [sys.executable, "-m", "webapp.cli", "serve", "--robot", robot]
     cmd += ["--api-port", str(api_port), "--viser-port", str(viser_port)]
@@ -294,6 +295,7 @@ def served(
         cmd += ["--rate", str(rate_hz)]
     if not realtime:
         cmd.append("--no-realtime")
+    cmd += extra
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         startup = _wait_live(proc, api_port, viser_port)

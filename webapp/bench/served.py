@@ -87,6 +87,8 @@ class ServedBench:
     sleep [µs]: near `paced_step_p50_us`, the cost of a cold step is not the wake-up's."""
     idle: ServedPhase
     one_viewer: ServedPhase
+    isolate_cpu: int | None = None
+    """`sopra serve --isolate-cpu` of the run, None without."""
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ServedBench:
@@ -95,9 +97,11 @@ class ServedBench:
         return cls(**{**d, **phases})
 
     def format_report(self) -> str:
+        isolation = "" if self.isolate_cpu is None else f" --isolate-cpu {self.isolate_cpu}"
         lines = [
-            f"served system (sopra serve + sopra bridge sim, SIMULATION; loop {self.rate_hz:g} Hz, "
-            f"{self.scheduling}); isolated control step p50 {self.isolated_step_p50_us:.0f} µs "
+            f"served system (sopra serve{isolation} + sopra bridge sim, SIMULATION; loop "
+            f"{self.rate_hz:g} Hz, {self.scheduling}); isolated control step p50 "
+            f"{self.isolated_step_p50_us:.0f} µs "
             f"back to back, {self.paced_step_p50_us:.0f} µs alone at {self.rate_hz:g} Hz "
             f"({self.busy_step_p50_us:.0f} µs busy-waiting between steps instead of sleeping)"
         ]
@@ -181,8 +185,11 @@ async def _phase(
     )
 
 
-def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
-    """`sopra serve` idle for `seconds`, then with one viewer client for `seconds`."""
+def bench_served(
+    seconds: float = 20.0, realtime: bool = True, isolate_cpu: int | None = None
+) -> ServedBench:
+    """`sopra serve` idle for `seconds`, then with one viewer client for `seconds`; with
+    `isolate_cpu`, `sopra serve --isolate-cpu` (the isolated steps are timed as always)."""
     from webapp.core.runtime import ServeSettings
 
     rate_hz = ServeSettings.rate_hz
@@ -194,7 +201,8 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
     # And with the CPU kept busy between them (normal scheduling: a spin at the loop's
     # priority would hold a core from everything else): no idle CPU to wake.
     busy = bench_control_step(robot, int(5 * rate_hz), 1.0 / rate_hz, busy_wait=True)["p50"]
-    with served("benchserved", None, realtime) as (pid, api_port, viser_port, _startup):
+    extra = () if isolate_cpu is None else ("--isolate-cpu", str(isolate_cpu))
+    with served("benchserved", None, realtime, extra) as (pid, api_port, viser_port, _startup):
         children = _children(pid)
         if len(children) != 1:
             raise RuntimeError(f"expected one bridge child of sopra serve, found {children}")
@@ -212,6 +220,7 @@ def bench_served(seconds: float = 20.0, realtime: bool = True) -> ServedBench:
     return ServedBench(
         rate_hz=rate_hz,
         scheduling=loop["scheduling"],
+        isolate_cpu=isolate_cpu,
         isolated_step_p50_us=isolated,
         paced_step_p50_us=paced,
         busy_step_p50_us=busy,

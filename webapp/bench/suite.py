@@ -87,8 +87,10 @@ def run_bench(
     progress: Any = None,
     only: tuple[str, ...] = PARTS,
     realtime: bool = True,
+    isolate_cpu: int | None = None,
 ) -> dict[str, Any]:
-    """The benchmark figures of the parts in `only`, as one JSON-ready dict."""
+    """The benchmark figures of the parts in `only`, as one JSON-ready dict; `isolate_cpu`
+    is passed to the served part's `sopra serve --isolate-cpu`."""
     from webapp.bench.loop import bench_control_step, bench_loop
 
     say = progress or (lambda _msg: None)
@@ -148,7 +150,8 @@ def run_bench(
             f"sopra serve with its simulator: {2 * loop_seconds:g} s idle, then "
             f"{2 * loop_seconds:g} s with one viewer client (start-up first)…"
         )
-        out["served"] = dataclasses.asdict(bench_served(2 * loop_seconds, realtime))
+        served = bench_served(2 * loop_seconds, realtime, isolate_cpu)
+        out["served"] = dataclasses.asdict(served)
     if "festo" in only:
         from webapp.bench.festo_cycle import bench_festo_cycle
 

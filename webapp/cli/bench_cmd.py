@@ -25,6 +25,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         progress=stderr,
         only=only,
         realtime=not args.no_realtime,
+        isolate_cpu=args.isolate_cpu,
     )
     print(json.dumps(result) if args.json else format_report(result))
     return 0
@@ -69,4 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run only these parts (repeatable; default all)",
     )
     add_realtime_flag(p)
+    p.add_argument(
+        "--isolate-cpu",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the served part runs `sopra serve --isolate-cpu N` (see its --help)",
+    )
     p.set_defaults(func=cmd_bench)

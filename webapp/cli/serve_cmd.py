@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from hw.session import DEFAULT_ENDPOINT
 from webapp.cli.common import (
@@ -37,6 +38,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from webapp.core.access import check_origin, operator_token
     from webapp.core.collector import freeze_imported_heap
     from webapp.core.runtime import ServeSettings
+    from webapp.core.scheduling import keep_off_cpu
     from webapp.serve import ServeError, serve
     from webapp.viewer.redraw import check_rate_hz as check_viewer_rate_hz
 
@@ -58,6 +60,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             rate_hz=args.rate,
             viewer_rate_hz=check_viewer_rate_hz(args.viewer_rate),
             realtime=not args.no_realtime,
+            isolate_cpu=args.isolate_cpu,
             robot=args.robot,
             config_path=args.config,
             data_dir=args.data_dir,
@@ -72,6 +75,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"sopra serve: --host {args.host} is not loopback, so commands need the operator "
             f"token (generated, shown only now):\n  {access.token}\n"
             f"  send it as `Authorization: Bearer <token>`; the e-stop never needs it",
+            flush=True,
+        )
+    if settings.isolate_cpu is not None:
+        # Before any thread or bridge starts: they all inherit the other CPUs.
+        keep_off_cpu(settings.isolate_cpu)
+        others = sorted(os.sched_getaffinity(0))
+        print(
+            f"sopra serve: the control loop runs on CPU {settings.isolate_cpu} alone, "
+            f"everything else (bridges too) on CPUs {others}",
             flush=True,
         )
     freeze_imported_heap()  # before any thread starts (webapp/core/collector.py)
@@ -115,6 +127,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=200.0, metavar="HZ", help="control rate (200)")
     p.add_argument("--viewer-rate", type=float, default=30.0, metavar="HZ", help="3D view fps (30)")
     add_realtime_flag(p)
+    p.add_argument(
+        "--isolate-cpu",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the control loop alone on CPU N, everything else (bridges too) on the "
+        "others, and keep idle CPUs polling instead of halting while it runs (writing 0 to "
+        "/dev/cpu_dma_latency, which needs root): on a 2-vCPU VM its step cost about 30 %% "
+        "less, at the price of CPUs that never sleep (docs/architecture.md, 'Control "
+        "loop'). Default: off",
+    )
     p.add_argument(
         "--token",
         default=None,

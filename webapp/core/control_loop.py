@@ -27,7 +27,12 @@ from hw.link import Link, age_s
 from hw.messages import VALVE_STATE_MIN_HZ, TelemetryState, ValveCommand, ValveState, as_floats
 from webapp.core.fault_episodes import FaultTracker
 from webapp.core.loop_stats import LoopStats
-from webapp.core.scheduling import NOT_ASKED, quick_gil_hand_over, raise_thread_priority
+from webapp.core.scheduling import (
+    NOT_ASKED,
+    isolated_cpu,
+    quick_gil_hand_over,
+    raise_thread_priority,
+)
 
 Array = NDArray[np.float64]
 SPIN_S = 0.0012
@@ -90,6 +95,7 @@ class ControlLoop:
         hold_periods: float = 3.0,
         realtime: bool = True,
         blocking_wait: bool = False,
+        cpu: int | None = None,
     ) -> None:
         check_rate_hz(rate_hz)
         self.controller = controller
@@ -109,6 +115,8 @@ class ControlLoop:
         """Wait for each tick in `time.sleep`, blocking the asyncio loop: its other callbacks
         run once per tick, after the step. Cheaper than asyncio's timer; for a loop that has
         its thread to itself (docs/architecture.md, "Control loop")."""
+        self.cpu = cpu
+        """`run()` takes this CPU alone, idle CPUs kept polling (`isolated_cpu`); None: any."""
         self.stats = LoopStats()
         self.seq = 0
         self.gripper_closed = False
@@ -218,7 +226,9 @@ class ControlLoop:
         else:
             self.stats.scheduling = NOT_ASKED
         try:
-            with quick_gil_hand_over():
+            with quick_gil_hand_over(), isolated_cpu(self.cpu) as placed:
+                if placed:
+                    self.stats.scheduling += f", {placed}"
                 await self._ticks()
         finally:
             restore()

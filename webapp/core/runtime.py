@@ -43,7 +43,7 @@ from webapp.core.control_loop import ControlLoop, check_rate_hz
 from webapp.core.lease import IMPLICIT_LEASE_S, LEASE_S, ControlLease
 from webapp.core.recording import Recorder
 from webapp.core.recording_retention import DEFAULT_RECORDINGS_MAX_GB, GB, Deleted
-from webapp.core.scheduling import spawning_at
+from webapp.core.scheduling import check_isolated_cpu, spawning_at
 
 Array = NDArray[np.float64]
 ARM_BODIES = {"mount", "stage", "tip"}
@@ -79,6 +79,10 @@ class ServeSettings:
     rate_hz: float = 200.0
     realtime: bool = True
     """The control thread asks for SCHED_FIFO (see `webapp.core.scheduling`)."""
+    isolate_cpu: int | None = None
+    """The control thread runs on this CPU alone, everything else of the process and its
+    bridges on the others, idle CPUs kept polling (`webapp.core.scheduling.isolated_cpu`);
+    the caller keeps the rest off it (`keep_off_cpu`) before any thread starts."""
     robot: str = DEFAULT_ROBOT
     config_path: Path | None = None
     data_dir: Path = Path("sopra-data")
@@ -115,6 +119,8 @@ class ServeSettings:
                 raise ValueError(f"--{name.replace('_', '-')} must be a port 1–65535, got {port}")
         if self.api_port == self.viser_port:
             raise ValueError("--api-port and --viser-port must differ")
+        if self.isolate_cpu is not None:
+            check_isolated_cpu(self.isolate_cpu)
 
 
 class UnreachableTargetError(Exception):
@@ -234,6 +240,7 @@ class Runtime:
                 rate_hz=self.settings.rate_hz,
                 realtime=self.settings.realtime,
                 blocking_wait=True,  # this thread's loop has only the link's callbacks besides
+                cpu=self.settings.isolate_cpu,
             )
             self.control.stats.link_scheduling = link_scheduling
             self.control.on_telemetry = self._on_telemetry

@@ -123,3 +123,65 @@ def spawning_at(priority: int = LINK_PRIORITY, enabled: bool = True) -> Iterator
         yield label
     finally:
         restore()
+
+
+PM_QOS_DEVICE = "/dev/cpu_dma_latency"
+"""Linux's CPU latency request: 0 held open keeps every idle CPU polling, never halted."""
+
+
+def check_isolated_cpu(cpu: int) -> int:
+    """`cpu` if the loop can have it to itself: one of this process's CPUs, with another
+    left for everything else; else ValueError saying why."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ValueError(f"--isolate-cpu {cpu}: this process may run on CPUs {allowed} only")
+    if len(allowed) < 2:
+        raise ValueError(f"--isolate-cpu {cpu}: needs a second CPU for everything else")
+    if not os.access(PM_QOS_DEVICE, os.W_OK):
+        # Pinned without it, the loop's core halts between ticks: its step got slower.
+        raise ValueError(
+            f"--isolate-cpu {cpu}: needs to write {PM_QOS_DEVICE} (root), to keep the "
+            "idle CPUs from halting; without that a CPU of its own makes the loop slower"
+        )
+    return cpu
+
+
+def keep_off_cpu(cpu: int) -> None:
+    """Every thread of this process (those libraries started at import too), and every
+    thread and process they start from now on, runs on this process's other CPUs; the
+    loop's thread then takes `cpu` with `isolated_cpu`."""
+    others = os.sched_getaffinity(0) - {check_isolated_cpu(cpu)}
+    os.sched_setaffinity(0, others)
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            os.sched_setaffinity(tid, others)
+
+
+@contextlib.contextmanager
+def isolated_cpu(cpu: int | None) -> Iterator[str]:
+    """Inside, the calling thread runs on `cpu` alone, and every idle CPU polls instead of
+    halting (the latency request held at 0); yields a label for reports ("" for None).
+
+    Why both: after a halt, or after other threads ran on its core, a step costs several
+    times its warm cost (docs/architecture.md, "Control loop"); one alone gains nothing,
+    together they keep the loop's core warm. The request is released with the file, so
+    also when the process dies; without the permission it says so and the pin stays."""
+    if cpu is None:
+        yield ""
+        return
+    previous = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        fd = os.open(PM_QOS_DEVICE, os.O_WRONLY)
+        os.write(fd, (0).to_bytes(4, sys.byteorder))
+    except OSError as exc:
+        fd, label = None, f"on CPU {cpu} alone (idle CPUs not kept polling: {exc.strerror})"
+    else:
+        label = f"on CPU {cpu} alone, idle CPUs kept polling"
+    try:
+        yield label
+    finally:
+        if fd is not None:
+            os.close(fd)
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, previous)

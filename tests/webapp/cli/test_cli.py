@@ -107,6 +107,7 @@ def test_help_of_every_command(command: str) -> None:
         ["experiment", "tracking", "--plant", "rod", "--rod-links", "0"],
         ["serve", "--plant", "rod", "--rod-links", "101"],
         ["serve", "--recordings-max-gb", "-1"],
+        ["serve", "--isolate-cpu", "4096"],
     ],
 )
 def test_bad_flag_values_exit_2(args: list[str]) -> None:

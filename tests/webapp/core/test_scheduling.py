@@ -3,16 +3,28 @@ and the previous policy back afterwards."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import pytest
 
-from webapp.core.scheduling import NOT_ASKED, raise_thread_priority, spawning_at
+from webapp.core.scheduling import (
+    NOT_ASKED,
+    PM_QOS_DEVICE,
+    check_isolated_cpu,
+    isolated_cpu,
+    raise_thread_priority,
+    spawning_at,
+)
 
 T = TypeVar("T")
+REPO = Path(__file__).resolve().parents[3]
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux only")
 
 
@@ -90,3 +102,84 @@ def test_spawning_at_disabled_changes_nothing() -> None:
             return label, _in_thread(lambda: os.sched_getscheduler(0))
 
     assert _in_thread(body) == (NOT_ASKED, os.SCHED_OTHER)
+
+
+# --- a CPU of the loop's own ------------------------------------------------------------------
+
+TWO_CPUS = len(os.sched_getaffinity(0)) >= 2
+QOS_WRITABLE = os.access(PM_QOS_DEVICE, os.W_OK)
+
+
+def _qos_target_us() -> int:
+    """The CPU latency target now in force (what every holder of the device asked, least)."""
+    with open(PM_QOS_DEVICE, "rb") as f:
+        return int.from_bytes(f.read(4), sys.byteorder)
+
+
+@pytest.mark.skipif(not (TWO_CPUS and QOS_WRITABLE), reason="needs 2 CPUs and root")
+def test_isolated_cpu_pins_the_thread_and_keeps_the_cpus_polling_while_inside() -> None:
+    """Inside `isolated_cpu(N)` the calling thread may run on CPU N only and the latency
+    target is 0 (idle CPUs poll); afterwards both are as before. None changes nothing."""
+    cpu = max(os.sched_getaffinity(0))
+    before_us = _qos_target_us()
+
+    def body() -> tuple[str, set[int], int, str]:
+        previous = os.sched_getaffinity(0)
+        with isolated_cpu(cpu) as label:
+            inside, target_us = os.sched_getaffinity(0), _qos_target_us()
+        assert os.sched_getaffinity(0) == previous
+        with isolated_cpu(None) as unchanged:
+            assert os.sched_getaffinity(0) == previous
+        return label, inside, target_us, unchanged
+
+    label, inside, target_us, unchanged = _in_thread(body)
+    assert label == f"on CPU {cpu} alone, idle CPUs kept polling"
+    assert inside == {cpu} and target_us == 0
+    assert _qos_target_us() == before_us > 0  # released with the file
+    assert unchanged == ""
+
+
+def test_an_isolated_cpu_must_be_one_of_ours_with_another_left() -> None:
+    """`check_isolated_cpu` refuses a CPU this process may not run on, and a process with
+    a single CPU (nothing left for everything else), saying which."""
+    allowed = sorted(os.sched_getaffinity(0))
+    with pytest.raises(ValueError, match=r"may run on CPUs \[.*\] only"):
+        check_isolated_cpu(max(allowed) + 1)
+
+    def on_one_cpu() -> str:
+        os.sched_setaffinity(0, {allowed[0]})  # this thread only
+        try:
+            check_isolated_cpu(allowed[0])
+        except ValueError as exc:
+            return str(exc)
+        return "accepted"
+
+    assert _in_thread(on_one_cpu).endswith("needs a second CPU for everything else")
+
+
+@pytest.mark.skipif(not (TWO_CPUS and QOS_WRITABLE), reason="needs 2 CPUs and root")
+def test_keep_off_cpu_moves_every_thread_and_what_they_start() -> None:
+    """In a process of its own: a thread started before (as libraries start them at import),
+    the calling thread, and a thread and a process started after all keep off CPU N."""
+    cpu = max(os.sched_getaffinity(0))
+    program = f"""
+import os, subprocess, sys, threading, json
+from webapp.core.scheduling import keep_off_cpu
+stop = threading.Event()
+early = threading.Thread(target=stop.wait); early.start()
+keep_off_cpu({cpu})
+later = threading.Thread(target=stop.wait); later.start()
+child = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+                       capture_output=True, text=True).stdout
+masks = {{t: sorted(os.sched_getaffinity(int(t))) for t in os.listdir("/proc/self/task")}}
+stop.set()
+print(json.dumps({{"threads": list(masks.values()), "child": json.loads(child)}}))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", program], capture_output=True, text=True, cwd=REPO, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    seen = json.loads(out.stdout)
+    others = sorted(os.sched_getaffinity(0) - {cpu})
+    assert len(seen["threads"]) >= 3 and all(m == others for m in seen["threads"]), seen
+    assert seen["child"] == others
