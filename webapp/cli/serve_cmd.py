@@ -134,7 +134,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="run the control loop alone on CPU N, everything else (bridges too) on the "
         "others, and keep idle CPUs polling instead of halting while it runs (writing 0 to "
-        "/dev/cpu_dma_latency, which needs root): on a 2-vCPU VM its step cost about 30 %% "
+        "/dev/cpu_dma_latency, which needs root): on a 2-vCPU VM its tick cost about 40 %% "
         "less, at the price of CPUs that never sleep (docs/architecture.md, 'Control "
         "loop'). Default: off",
     )
