@@ -19,6 +19,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.seconds <= 0:
         raise UsageError("--seconds must be > 0")
     only = tuple(args.only) if args.only else PARTS
+    if args.isolate_cpu is not None:
+        from webapp.core.scheduling import check_isolated_cpu
+
+        try:
+            check_isolated_cpu(args.isolate_cpu)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     result = run_bench(
         robot,
         loop_seconds=args.seconds,

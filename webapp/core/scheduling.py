@@ -170,7 +170,11 @@ def isolated_cpu(cpu: int | None) -> Iterator[str]:
         yield ""
         return
     previous = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {cpu})
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:  # the CPU went offline, or a cpuset took it, since the check
+        yield f"not on CPU {cpu} (refused: {exc.strerror})"
+        return
     try:
         fd = os.open(PM_QOS_DEVICE, os.O_WRONLY)
         os.write(fd, (0).to_bytes(4, sys.byteorder))

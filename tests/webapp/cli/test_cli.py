@@ -108,6 +108,7 @@ def test_help_of_every_command(command: str) -> None:
         ["serve", "--plant", "rod", "--rod-links", "101"],
         ["serve", "--recordings-max-gb", "-1"],
         ["serve", "--isolate-cpu", "4096"],
+        ["bench", "--only", "served", "--isolate-cpu", "4096"],
     ],
 )
 def test_bad_flag_values_exit_2(args: list[str]) -> None:

@@ -139,6 +139,20 @@ def test_isolated_cpu_pins_the_thread_and_keeps_the_cpus_polling_while_inside() 
     assert unchanged == ""
 
 
+def test_an_isolated_cpu_refused_by_the_os_is_said_and_changes_nothing() -> None:
+    """A CPU the kernel will not give (offline, or taken by a cpuset since the check):
+    the loop runs where it was, and the label says why."""
+
+    def body() -> tuple[str, bool]:
+        previous = os.sched_getaffinity(0)
+        with isolated_cpu(4096) as label:
+            unchanged = os.sched_getaffinity(0) == previous
+        return label, unchanged and os.sched_getaffinity(0) == previous
+
+    label, unchanged = _in_thread(body)
+    assert label == "not on CPU 4096 (refused: Invalid argument)" and unchanged
+
+
 def test_an_isolated_cpu_must_be_one_of_ours_with_another_left() -> None:
     """`check_isolated_cpu` refuses a CPU this process may not run on, and a process with
     a single CPU (nothing left for everything else), saying which."""
