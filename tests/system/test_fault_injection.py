@@ -479,9 +479,18 @@ def test_killed_server_vents_and_restart_holds(tmp_path: Path) -> None:
             "the server to hold",
             every=0.2,
         )
-        time.sleep(0.5)
+
+        def watching() -> bool:
+            with lock:
+                return bool(states) and bool(commands)
+
+        # The test's subscriptions reach the bridge over its own link: beside two CPU hogs
+        # no valve state had arrived 0.5 s after the server held, once. Wait as a client
+        # would, then look at the newest state.
+        wait_for(watching, 30, "valve states and commands at the test's session")
+        time.sleep(0.2)
         with lock:
-            assert states and states[-1][1].fault is None
+            assert states[-1][1].fault is None, states[-1]
         t_kill = time.monotonic_ns()
         server.proc.send_signal(signal.SIGKILL)
         server.proc.wait(5)
