@@ -319,7 +319,7 @@ def test_isolate_cpu_gives_the_loop_a_cpu_of_its_own(tmp_path: Path) -> None:
             f"/proc/{served.proc.pid}/task/{t}" for t in os.listdir(f"/proc/{served.proc.pid}/task")
         ]
         masks = {t: _cpus(t) for t in tasks}
-        assert sorted(masks.values(), key=len).count({cpu}) == 1, masks  # the control thread
+        assert list(masks.values()).count({cpu}) == 1, masks  # the control thread
         assert all(m == others for m in masks.values() if m != {cpu}), masks
         (sim,) = _children(served.proc.pid)
         assert all(_cpus(t) == others for t in os.listdir(f"/proc/{sim}/task")), sim

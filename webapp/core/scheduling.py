@@ -102,12 +102,17 @@ def raise_process_priority(priority: int = BRIDGE_PRIORITY) -> str:
     label, _restore = raise_thread_priority(priority, inherited=True)
     if not label.startswith("SCHED_FIFO"):
         return label
-    for tid in (
-        int(t) for t in os.listdir("/proc/self/task") if int(t) != threading.get_native_id()
-    ):
-        with contextlib.suppress(OSError):  # a thread that ended meanwhile
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    me = threading.get_native_id()
+    for tid in _threads_of_this_process():
+        if tid != me:
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     return label
+
+
+def _threads_of_this_process() -> list[int]:
+    """The native ids of every thread of this process, those libraries started too."""
+    return [int(t) for t in os.listdir("/proc/self/task")]
 
 
 @contextlib.contextmanager
@@ -151,8 +156,7 @@ def keep_off_cpu(cpu: int) -> None:
     thread and process they start from now on, runs on this process's other CPUs; the
     loop's thread then takes `cpu` with `isolated_cpu`."""
     others = os.sched_getaffinity(0) - {check_isolated_cpu(cpu)}
-    os.sched_setaffinity(0, others)
-    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+    for tid in _threads_of_this_process():  # the calling thread among them
         with contextlib.suppress(OSError):  # a thread that ended meanwhile
             os.sched_setaffinity(tid, others)
 
